@@ -1,0 +1,8 @@
+"""koopmanflow: the KoopmanFlow policy server.
+
+The subpackages live in the repository's top-level folders (see pyproject.toml):
+``koopmanflow.protocol`` (protocol/), ``koopmanflow.client`` (client/), ``koopmanflow.server``
+(server/), ``koopmanflow.policy`` (policy/), ``koopmanflow.envs`` (envs/).
+"""
+
+__version__ = "0.1.0"
