@@ -1,0 +1,235 @@
+"""Typed configs for the model and training, and the named presets.
+
+Presets: ``tiny`` (tests, seconds), ``small`` (2 CPU cores, <= 30 min on 100 demos, horizon 4),
+``small-h16`` (horizon 16, n_obs 8: the frequency mask and DMD windows really work), ``paper``
+(the paper's scale, ~224M parameters). A preset name may carry a method suffix:
+``small:fm``, ``small:cfm``, ``small:mlp_readout``.
+
+Where the paper is silent the value is ours (marked "ours" below), following ../shared/DESIGN.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields, asdict
+from typing import Any, Literal
+
+Method = Literal["koopmanflow", "fm", "cfm", "mlp_readout"]
+METHODS: tuple[str, ...] = ("koopmanflow", "fm", "cfm", "mlp_readout")
+
+
+class ConfigError(ValueError):
+    """A config value is out of range or names something unknown."""
+
+
+@dataclass
+class ModelConfig:
+    """Architecture of the KoopmanFlow network (paper Sec. 3.1-3.2)."""
+
+    method: str = "koopmanflow"
+    """koopmanflow (HKFFN + fused co-training) | fm (monolithic flow matching, NFE 10) |
+    cfm (consistency flow training without HKFFN, ManiFlow-like) | mlp_readout (HKFFN -> MLP ablation)."""
+    horizon: int = 4
+    """T: action steps per chunk (paper C.3: 4 for Adroit/DexArt/MetaWorld, 16 for RoboTwin)."""
+    n_obs_steps: int = 2
+    """observation history length (paper C.3: 2, or 8 with horizon 16)."""
+    n_action_steps: int = 3
+    """steps executed before replanning (paper C.3: 3 of 4, 12 of 16)."""
+    d_model: int = 128
+    """D: width of the action tokens in the DiT."""
+    n_layers: int = 2
+    n_heads: int = 4
+    mlp_ratio: float = 4.0
+    state_hidden: int = 128
+    pc_hidden: tuple[int, ...] = (32, 64)
+    """per-point MLP widths of the DP3-style point-cloud encoder (each Linear-LayerNorm-ReLU)."""
+    pc_num_tokens: int = 32
+    """point tokens kept per observation step for cross-attention (ours: a strided subset, for CPU cost)."""
+    image_channels: tuple[int, ...] = (16, 32, 64)
+    lang_dim: int = 0
+    """size of an optional language embedding vector given with the observation (0: none)."""
+    fourier_dim: int = 32
+    """Gaussian-Fourier features of the event variable (ours: the consistency step dt)."""
+    fourier_scale: float = 4.0
+    # Hybrid Koopman FFN (Sec. 3.1-3.2)
+    hkffn_blocks: str = "last"
+    """last: one terminal HKFFN (default) | all: HKFFN also replaces the FFN of every DiT block."""
+    alpha: float = 0.85
+    """cumulative spectral energy kept in X_inv (paper: plateau 0.80-0.90; ours 0.85)."""
+    spectrum_momentum: float = 0.99
+    """EMA momentum of the dataset-averaged amplitude spectrum of h_in (ours)."""
+    koopman_dim: int = 64
+    """lifted dimension of the invariant branch (E_inv output, K_inv is koopman_dim^2)."""
+    dynamic_dim: int = 128
+    """d: lifted dimension of the variant branch where localized DMD runs (paper: 128)."""
+    dmd_lambda: float = 1e-3
+    """Tikhonov damping lambda of K_loc (paper B.1: 1e-3)."""
+    dmd_solver: str = "gram"
+    """gram: K_loc = Y (X^T X + lambda I)^-1 X^T | svd: thin SVD with filter factors s/(s^2+lambda)."""
+    tau_w: int = 0
+    """DMD window length; 0 means the paper's max(4, T // 4)."""
+    koopman_recon: bool = False
+    """add the optional Koopman reconstruction loss (introduction; off by default)."""
+
+    def validate(self) -> "ModelConfig":
+        if self.method not in METHODS:
+            raise ConfigError(f"method {self.method!r} is unknown; expected one of {METHODS}")
+        if self.hkffn_blocks not in ("last", "all"):
+            raise ConfigError(f"hkffn_blocks must be 'last' or 'all', got {self.hkffn_blocks!r}")
+        if self.dmd_solver not in ("gram", "svd"):
+            raise ConfigError(f"dmd_solver must be 'gram' or 'svd', got {self.dmd_solver!r}")
+        if not 0.0 < self.alpha <= 1.0:
+            raise ConfigError(f"alpha must be in (0, 1], got {self.alpha}")
+        if self.horizon < 2:
+            raise ConfigError(f"horizon must be >= 2 (DMD needs two steps), got {self.horizon}")
+        if not 1 <= self.n_action_steps <= self.horizon:
+            raise ConfigError(f"n_action_steps must be in [1, horizon={self.horizon}], got {self.n_action_steps}")
+        if self.n_obs_steps < 1:
+            raise ConfigError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        if self.d_model % self.n_heads or (self.d_model // self.n_heads) % 2:
+            raise ConfigError(f"d_model={self.d_model} must split into n_heads={self.n_heads} heads of even size (RoPE)")
+        return self
+
+    @property
+    def has_hkffn(self) -> bool:
+        return self.method == "koopmanflow"
+
+    @property
+    def window(self) -> int:
+        """tau_w = max(4, T // 4) (Sec. 3.2), capped at T (ours: T < tau_w uses one window of all T steps)."""
+        w = self.tau_w if self.tau_w > 0 else max(4, self.horizon // 4)
+        return min(w, self.horizon)
+
+
+@dataclass
+class TrainConfig:
+    """Fused co-training (Sec. 3.3, Algorithm E.1) and the optimiser."""
+
+    batch_size: int = 64
+    steps: int = 1000
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    r_ct: float = 0.2
+    """consistency batch ratio r_ct (paper: 0.2; ManiFlow: 0.25)."""
+    lambda_dec: float = 0.5
+    """lambda_dec weighting L_decoupled (paper: 0.5)."""
+    lambda_temporal: float = 0.1
+    """L_temp_diff and L_change_rate weight (appendix B gives none; ours 0.1)."""
+    lambda_spatial: float = 0.01
+    """L_spatial weight (appendix B gives none; ours 0.01)."""
+    lambda_recon: float = 0.1
+    """weight of the optional Koopman reconstruction loss (ours)."""
+    use_ct: bool = True
+    use_decoupled: bool = True
+    use_reg: bool = True
+    fm_t_dist: str = "uniform"
+    """t for the FM part: uniform (paper Alg. E.1) | beta (ManiFlow: Beta(1, 1.5) * 0.999)."""
+    ema_max_decay: float = 0.9999
+    ema_power: float = 0.75
+    """EMA decay = min(ema_max_decay, 1 - (1 + step)^-ema_power) (ManiFlow's schedule)."""
+    val_fraction: float = 0.05
+    """fraction of episodes held out for validation (at least one when there are >= 2)."""
+    log_every: int = 20
+    ckpt_every: int = 200
+    seed: int = 0
+    num_threads: int = 2
+
+    def validate(self) -> "TrainConfig":
+        if not 0.0 <= self.r_ct < 1.0:
+            raise ConfigError(f"r_ct must be in [0, 1), got {self.r_ct}")
+        if self.fm_t_dist not in ("uniform", "beta"):
+            raise ConfigError(f"fm_t_dist must be 'uniform' or 'beta', got {self.fm_t_dist!r}")
+        if self.batch_size < 2:
+            raise ConfigError(f"batch_size must be >= 2, got {self.batch_size}")
+        return self
+
+
+@dataclass
+class Preset:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    default_nfe: int = 1
+
+
+def _preset(name: str) -> Preset:
+    if name == "tiny":
+        return Preset(
+            ModelConfig(d_model=64, n_layers=2, n_heads=4, state_hidden=64, pc_hidden=(16, 32), pc_num_tokens=8,
+                        image_channels=(8, 16, 16), fourier_dim=16, koopman_dim=32, dynamic_dim=32),
+            TrainConfig(batch_size=64, steps=400, lr=1e-3, warmup_steps=20, ckpt_every=200),
+        )
+    if name == "small":
+        return Preset(
+            ModelConfig(d_model=128, n_layers=4, n_heads=4, state_hidden=128, pc_hidden=(32, 64, 128), pc_num_tokens=32,
+                        koopman_dim=64, dynamic_dim=128),
+            TrainConfig(batch_size=128, steps=6000, lr=3e-4, warmup_steps=200, ckpt_every=500),
+        )
+    if name == "small-h16":
+        p = _preset("small")
+        p.model.horizon, p.model.n_obs_steps, p.model.n_action_steps = 16, 8, 12
+        return p
+    if name == "paper":
+        # Sized to the paper's ~224M parameters: 8 DiT blocks (the bimanual runs put HKFFN in all 8).
+        return Preset(
+            ModelConfig(d_model=1024, n_layers=8, n_heads=16, state_hidden=512, pc_hidden=(64, 128, 256, 512),
+                        pc_num_tokens=128, image_channels=(32, 64, 128, 256), fourier_dim=256,
+                        koopman_dim=512, dynamic_dim=128),
+            TrainConfig(batch_size=256, steps=200_000, lr=1e-4, warmup_steps=1000, ckpt_every=5000),
+        )
+    raise ConfigError(f"unknown config {name!r}; expected one of tiny, small, small-h16, paper "
+                      "(optionally with a method suffix, e.g. small:fm)")
+
+
+PRESETS: tuple[str, ...] = ("tiny", "small", "small-h16", "paper")
+
+
+def get_preset(name: str) -> Preset:
+    """``tiny`` / ``small`` / ``small-h16`` / ``paper``, optionally ``<name>:<method>``."""
+    base, _, method = name.partition(":")
+    p = _preset(base)
+    if method:
+        p.model.method = method
+    if p.model.method == "fm":
+        p.default_nfe = 10  # monolithic flow matching is sampled with 10 Euler steps
+        p.train.r_ct = 0.0
+        p.train.use_ct = False
+    if not p.model.has_hkffn:
+        p.train.use_decoupled = False
+        p.train.use_reg = False
+    p.model.validate()
+    p.train.validate()
+    return p
+
+
+def _from_dict(cls, d: dict[str, Any]):
+    names = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ConfigError(f"{cls.__name__} has no field(s) {unknown}; known: {sorted(names)}")
+    kw = {}
+    for k, v in d.items():
+        kw[k] = tuple(v) if isinstance(v, list) else v
+    return cls(**kw)
+
+
+def model_config_from_dict(d: dict[str, Any]) -> ModelConfig:
+    return _from_dict(ModelConfig, d).validate()
+
+
+def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
+    return _from_dict(TrainConfig, d).validate()
+
+
+def to_dict(cfg) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}
+
+
+def override(cfg, **kw):
+    """A copy of a config dataclass with some fields replaced (unknown names are an error)."""
+    names = {f.name for f in fields(cfg)}
+    bad = sorted(set(kw) - names)
+    if bad:
+        raise ConfigError(f"{type(cfg).__name__} has no field(s) {bad}")
+    return dataclasses.replace(cfg, **kw)

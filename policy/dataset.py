@@ -1,0 +1,132 @@
+"""Zarr replay buffers in the DP3/ManiFlow layout and a sequence sampler padded at episode edges.
+
+Layout: ``data/state`` (stored name of the observation ``agent_pos``, as DP3), ``data/action``,
+``data/point_cloud``, ``data/img`` (observation ``image``), optional ``data/lang``, and
+``meta/episode_ends`` (cumulative, exclusive end index of each episode).
+
+A sample at step i of an episode [s, e) holds the observation history i-n_obs+1 .. i and the action
+chunk i .. i+T-1; indices outside the episode are clamped to its first / last step (explicit
+padding by repetition, as Diffusion Policy does). The policy executes chunk[0 : n_action_steps].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# zarr array name -> observation key
+OBS_KEYS = {"state": "agent_pos", "point_cloud": "point_cloud", "img": "image", "lang": "lang"}
+
+
+class DatasetError(ValueError):
+    pass
+
+
+@dataclass
+class ReplayBuffer:
+    data: dict[str, np.ndarray]  # "action" and observation keys, all (N_steps, ...)
+    episode_ends: np.ndarray
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
+
+    def episode_bounds(self, ep: int) -> tuple[int, int]:
+        s = int(self.episode_ends[ep - 1]) if ep > 0 else 0
+        return s, int(self.episode_ends[ep])
+
+    def obs_spec(self) -> dict[str, dict]:
+        spec = {}
+        for k, a in self.data.items():
+            if k == "action":
+                continue
+            spec[k] = {"shape": list(a.shape[1:]), "dtype": "uint8" if k == "image" else "float32"}
+        return spec
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.data["action"].shape[1])
+
+
+def load_replay_buffer(path: str | Path, keys: list[str] | None = None) -> ReplayBuffer:
+    """Read a zarr replay buffer into memory. keys: observation keys to load (default: all present)."""
+    import zarr
+
+    p = Path(path)
+    if not p.exists():
+        raise DatasetError(f"no dataset at {p}: make one with kf-collect (or check the path)")
+    try:
+        root = zarr.open_group(str(p), mode="r")
+    except Exception as e:  # noqa: BLE001 - zarr raises several types for a bad store
+        raise DatasetError(f"{p} is not a readable zarr group ({e}); expected the DP3 layout data/*, meta/episode_ends") from e
+    if "data" not in root or "meta" not in root or "episode_ends" not in root["meta"]:
+        raise DatasetError(f"{p} lacks data/ or meta/episode_ends: expected the DP3/ManiFlow replay-buffer layout")
+    dg = root["data"]
+    if "action" not in dg:
+        raise DatasetError(f"{p} has no data/action array")
+    ends = np.asarray(root["meta"]["episode_ends"][:], dtype=np.int64)
+    out = {"action": np.asarray(dg["action"][:], dtype=np.float32)}
+    for zname, key in OBS_KEYS.items():
+        if zname in dg and (keys is None or key in keys):
+            a = np.asarray(dg[zname][:])
+            out[key] = a if key == "image" else a.astype(np.float32)
+    if keys is not None:
+        missing = set(keys) - set(out)
+        if missing:
+            raise DatasetError(f"{p} lacks observation(s) {sorted(missing)}; it has {sorted(set(out) - {'action'})}")
+    n = len(out["action"])
+    if len(ends) == 0 or ends[-1] != n or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
+        raise DatasetError(f"{p}: meta/episode_ends must be increasing and end at the number of steps ({n}), got {ends[:5]}...")
+    for k, a in out.items():
+        if len(a) != n:
+            raise DatasetError(f"{p}: data/{k} has {len(a)} steps but data/action has {n}")
+    if "image" in out and out["image"].shape[-1] != 3 and out["image"].shape[1] == 3:
+        out["image"] = np.moveaxis(out["image"], 1, -1)  # CHW (some DP3 sets) -> HWC
+    return ReplayBuffer(out, ends)
+
+
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Episode indices for training and validation (at least one of each when n >= 2)."""
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(n)
+    n_val = 0 if n < 2 else max(1, int(round(n * val_fraction)))
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+class SequenceSampler:
+    """Random (obs history, action chunk) batches from the steps of the given episodes."""
+
+    def __init__(self, buf: ReplayBuffer, episodes: np.ndarray, n_obs_steps: int, horizon: int):
+        self.buf, self.n_obs, self.T = buf, n_obs_steps, horizon
+        idx, lo, hi = [], [], []
+        for ep in episodes:
+            s, e = buf.episode_bounds(int(ep))
+            idx.append(np.arange(s, e))
+            lo.append(np.full(e - s, s))
+            hi.append(np.full(e - s, e - 1))
+        self.index = np.concatenate(idx) if idx else np.zeros(0, np.int64)
+        self.lo = np.concatenate(lo) if lo else self.index
+        self.hi = np.concatenate(hi) if hi else self.index
+        if len(self.index) == 0:
+            raise DatasetError("no steps to sample from: the split holds no episodes")
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def get(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """rows: positions in [0, len). Returns obs keys (B, n_obs, ...) and 'action' (B, T, A)."""
+        g, lo, hi = self.index[rows], self.lo[rows], self.hi[rows]
+        oi = np.clip(g[:, None] + np.arange(-self.n_obs + 1, 1)[None], lo[:, None], hi[:, None])
+        ai = np.clip(g[:, None] + np.arange(self.T)[None], lo[:, None], hi[:, None])
+        out = {k: a[oi] for k, a in self.buf.data.items() if k != "action"}
+        out["action"] = self.buf.data["action"][ai]
+        return out
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        return self.get(rng.integers(0, len(self), batch_size))

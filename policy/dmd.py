@@ -1,0 +1,93 @@
+"""Localized Dynamic Mode Decomposition with Tikhonov damping (paper Sec. 3.2, Eq. 4; appendix B.1).
+
+Columns are states: X = [Z_1 .. Z_{tau_w-1}], Y = [Z_2 .. Z_{tau_w}], both d x m with m = tau_w - 1.
+
+    K_loc = Y X^T (X X^T + lambda I)^-1                                        (Eq. 4, the d x d form)
+          = Y (X^T X + lambda I)^-1 X^T                                        (push-through identity)
+
+The push-through form needs only the m x m Gram matrix X^T X (m = 3 at T = 4, d = 128): we never
+invert, nor even form, a d x d matrix in the model. ``apply_k_loc`` returns K_loc z for a batch of
+vectors z; ``k_loc`` forms K_loc itself (tests, analysis). The SVD variant uses X = U S V^T and
+K_loc = Y V diag(s / (s^2 + lambda)) U^T (filter factors), which is the same operator.
+
+All functions take batched tensors: X, Y (..., d, m). The small m x m systems are solved in float64
+(ours): with lambda = 1e-3 a float32 Gram matrix of large latents loses most digits.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _gram_solve(X: torch.Tensor, B: torch.Tensor, lam: float) -> torch.Tensor:
+    """(X^T X + lam I)^-1 B for X (..., d, m), B (..., m, k), in float64."""
+    Xd = X.double()
+    m = Xd.shape[-1]
+    G = Xd.transpose(-1, -2) @ Xd + lam * torch.eye(m, dtype=Xd.dtype, device=Xd.device)
+    # G is symmetric positive definite (eigenvalues >= lam), so Cholesky is safe even when X is rank-deficient.
+    L = torch.linalg.cholesky(G)
+    return torch.cholesky_solve(B.double(), L)
+
+
+def apply_k_loc(X: torch.Tensor, Y: torch.Tensor, Z: torch.Tensor, lam: float = 1e-3,
+                solver: str = "gram") -> torch.Tensor:
+    """K_loc Z without forming K_loc: Y (X^T X + lam I)^-1 (X^T Z).
+
+    X, Y: (..., d, m); Z: (..., d, k) columns to advance. Returns (..., d, k) in Z's dtype.
+    """
+    if solver == "gram":
+        coef = _gram_solve(X, X.double().transpose(-1, -2) @ Z.double(), lam)  # (..., m, k)
+        out = Y.double() @ coef
+    elif solver == "svd":
+        U, s, Vh = torch.linalg.svd(X.double(), full_matrices=False)  # thin SVD, U (..., d, m)
+        f = s / (s * s + lam)  # Tikhonov filter factors
+        coef = Vh.transpose(-1, -2) @ (f.unsqueeze(-1) * (U.transpose(-1, -2) @ Z.double()))
+        out = Y.double() @ coef
+    else:
+        raise ValueError(f"solver must be 'gram' or 'svd', got {solver!r}")
+    return out.to(Z.dtype)
+
+
+def k_loc(X: torch.Tensor, Y: torch.Tensor, lam: float = 1e-3, solver: str = "gram") -> torch.Tensor:
+    """K_loc (..., d, d) in the push-through (Gram) or SVD form; for tests and analysis."""
+    if solver == "gram":
+        return (Y.double() @ _gram_solve(X, X.double().transpose(-1, -2), lam)).to(X.dtype)
+    d = X.shape[-2]
+    eye = torch.eye(d, dtype=torch.float64, device=X.device).expand(*X.shape[:-2], d, d)
+    return apply_k_loc(X, Y, eye.to(X.dtype), lam, solver="svd")
+
+
+def k_loc_naive(X: torch.Tensor, Y: torch.Tensor, lam: float = 1e-3) -> torch.Tensor:
+    """Eq. 4 verbatim: Y X^T (X X^T + lam I)^-1, a d x d solve. Reference and benchmark only."""
+    d = X.shape[-2]
+    A = X @ X.transpose(-1, -2) + lam * torch.eye(d, dtype=X.dtype, device=X.device)
+    # K A = Y X^T  <=>  A^T K^T = (Y X^T)^T, and A is symmetric
+    return torch.linalg.solve(A, (Y @ X.transpose(-1, -2)).transpose(-1, -2)).transpose(-1, -2)
+
+
+def window_starts(T: int, tau_w: int) -> torch.Tensor:
+    """Start index of the window each step tau uses (ours; see ``localized_dmd``)."""
+    w = min(tau_w, T)
+    tau = torch.arange(T)
+    return (tau - w // 2).clamp(0, T - w)
+
+
+def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = "gram") -> torch.Tensor:
+    """Advance every step's latent by its local Koopman operator: out[:, tau] = K_loc(W(tau)) Z_tau.
+
+    Z: (B, T, d) latents Z_tau = E_var(x_var^(tau)). How windows tile T (ours):
+    - the windows are all tau_w-long runs of consecutive steps (stride 1, T - tau_w + 1 of them);
+    - step tau uses the window centred on it, clamped at the ends: start = clip(tau - tau_w // 2, 0, T - tau_w),
+      so every step lies inside the window whose dynamics advance it;
+    - each advanced state K_loc Z_tau is written back at tau (no averaging of overlaps: one window per step);
+    - T < tau_w: one window of all T steps (m = T - 1).
+    """
+    Bsz, T, d = Z.shape
+    w = min(tau_w, T)
+    # windows: (B, n_win, w, d) -> columns-as-states (B, n_win, d, w)
+    win = Z.unfold(1, w, 1)  # (B, n_win, d, w)
+    X, Y = win[..., :-1], win[..., 1:]
+    starts = window_starts(T, w).to(Z.device)  # (T,)
+    Xs, Ys = X[:, starts], Y[:, starts]  # (B, T, d, m)
+    out = apply_k_loc(Xs, Ys, Z.unsqueeze(-1), lam, solver)  # (B, T, d, 1)
+    return out.squeeze(-1)

@@ -1,0 +1,120 @@
+"""Observation encoders -> c_obs (global conditioning) and dense tokens (for cross-attention).
+
+- state MLP on ``agent_pos``;
+- point cloud in the DP3/ManiFlow style: a per-point MLP with LayerNorm, max-pooled to one global
+  feature per step; per-point features are kept as tokens for cross-attention (ours: a strided subset
+  of ``pc_num_tokens`` points per step, for CPU cost; FPS-ordered clouds make any subset well spread);
+- a small image CNN trained from scratch (no pretrained weights can be downloaded here);
+- an optional language embedding vector ``lang`` (given with the observation).
+Each step of the n_obs_steps history is encoded; the global features of all steps are concatenated
+and fused by an MLP into c_obs (D). Inputs are already normalised (see normalizer.py).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from .config import ModelConfig
+
+
+class PointCloudEncoder(nn.Module):
+    """DP3-style: per-point (Linear -> LayerNorm -> ReLU) stack, max-pool over points."""
+
+    def __init__(self, hidden: tuple[int, ...], out_dim: int, num_tokens: int):
+        super().__init__()
+        layers, i = [], 3
+        for h in hidden:
+            layers += [nn.Linear(i, h), nn.LayerNorm(h), nn.ReLU()]
+            i = h
+        self.mlp = nn.Sequential(*layers)
+        self.global_proj = nn.Sequential(nn.Linear(i, out_dim), nn.LayerNorm(out_dim))
+        self.token_proj = nn.Linear(i, out_dim)
+        self.num_tokens = num_tokens
+
+    def forward(self, pc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # pc: (B, S, N, 3) -> global (B, S, out), tokens (B, S * K, out)
+        f = self.mlp(pc)
+        g = self.global_proj(f.max(dim=2).values)
+        N = pc.shape[2]
+        K = min(self.num_tokens, N)
+        idx = torch.linspace(0, N - 1, K, device=pc.device).round().long()
+        tok = self.token_proj(f[:, :, idx])  # (B, S, K, out)
+        return g, tok.flatten(1, 2)
+
+
+class ImageEncoder(nn.Module):
+    """Small CNN from scratch: strided conv + GroupNorm + ReLU, spatial tokens and a pooled feature."""
+
+    def __init__(self, channels: tuple[int, ...], out_dim: int):
+        super().__init__()
+        layers, c = [], 3
+        for h in channels:
+            layers += [nn.Conv2d(c, h, 3, stride=2, padding=1), nn.GroupNorm(min(8, h), h), nn.ReLU()]
+            c = h
+        self.cnn = nn.Sequential(*layers)
+        self.global_proj = nn.Sequential(nn.Linear(c, out_dim), nn.LayerNorm(out_dim))
+        self.token_proj = nn.Linear(c, out_dim)
+
+    def forward(self, img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # img: (B, S, H, W, 3) float in [0, 1]
+        B, S = img.shape[:2]
+        x = img.flatten(0, 1).permute(0, 3, 1, 2)
+        f = self.cnn(x)  # (B*S, C, h, w)
+        g = self.global_proj(f.mean(dim=(2, 3))).view(B, S, -1)
+        tok = self.token_proj(f.flatten(2).transpose(1, 2))  # (B*S, h*w, out)
+        return g, tok.reshape(B, -1, tok.shape[-1])
+
+
+class ObsEncoder(nn.Module):
+    """Encodes the observation dict of one sample's history into (c_obs (B, D), tokens (B, L, D))."""
+
+    def __init__(self, cfg: ModelConfig, obs_spec: dict[str, dict]):
+        super().__init__()
+        D = cfg.d_model
+        self.keys = sorted(obs_spec)
+        known = {"agent_pos", "point_cloud", "image", "lang"}
+        unknown = set(self.keys) - known
+        if unknown:
+            raise ValueError(f"observation keys {sorted(unknown)} are not supported; expected among {sorted(known)}")
+        feat = 0
+        if "agent_pos" in obs_spec:
+            S = int(obs_spec["agent_pos"]["shape"][0])
+            self.state = nn.Sequential(nn.Linear(S, cfg.state_hidden), nn.ReLU(), nn.Linear(cfg.state_hidden, D))
+            self.state_token = nn.Linear(D, D)
+            feat += D
+        if "point_cloud" in obs_spec:
+            self.pc = PointCloudEncoder(cfg.pc_hidden, D, cfg.pc_num_tokens)
+            feat += D
+        if "image" in obs_spec:
+            self.image = ImageEncoder(cfg.image_channels, D)
+            feat += D
+        if "lang" in obs_spec:
+            E = int(obs_spec["lang"]["shape"][0])
+            self.lang = nn.Linear(E, D)
+            feat += D
+        if feat == 0:
+            raise ValueError("the observation spec is empty: expected at least one of agent_pos, point_cloud, image")
+        self.fuse = nn.Sequential(nn.Linear(feat * cfg.n_obs_steps, D), nn.SiLU(), nn.Linear(D, D))
+        self.n_obs_steps = cfg.n_obs_steps
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        globals_, tokens = [], []
+        if hasattr(self, "state"):
+            s = self.state(obs["agent_pos"])  # (B, S_obs, D)
+            globals_.append(s)
+            tokens.append(self.state_token(s))
+        if hasattr(self, "pc"):
+            g, t = self.pc(obs["point_cloud"])
+            globals_.append(g)
+            tokens.append(t)
+        if hasattr(self, "image"):
+            g, t = self.image(obs["image"])
+            globals_.append(g)
+            tokens.append(t)
+        if hasattr(self, "lang"):
+            la = self.lang(obs["lang"])  # (B, S_obs, D)
+            globals_.append(la)
+            tokens.append(la)
+        g = torch.cat(globals_, dim=-1).flatten(1)  # (B, S_obs * feat)
+        return self.fuse(g), torch.cat(tokens, dim=1)

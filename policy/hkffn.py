@@ -1,0 +1,171 @@
+"""Hybrid Koopman FFN (paper Sec. 3.1-3.2, Eqs. 1-3): the terminal readout that splits the velocity
+field into a time-invariant part v_inv and a time-variant part v_var.
+
+    X_inv, X_var = FourierFilter(h_in)                               (Eq. 1)
+    h_inv = D_inv(E_inv(X_inv) K_inv)                                (Eq. 2, top)
+    h_var = D_var(E_var(X_var) K_loc)                                (Eq. 2, bottom; K_loc from Eq. 4)
+    v_inv = Proj_inv(h_inv), v_var = Proj_var(h_var), v = v_inv + v_var   (Eq. 3)
+
+Both branches bypass the residual path (the HKFFN output is the velocity, not h_in + ...).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .dmd import localized_dmd
+
+
+def parseval_weights(T: int) -> torch.Tensor:
+    """Weight of each RFFT bin in the signal's energy: the bins 0 < k < T/2 stand for two conjugate bins."""
+    n = T // 2 + 1
+    w = torch.full((n,), 2.0)
+    w[0] = 1.0
+    if T % 2 == 0:
+        w[-1] = 1.0
+    return w
+
+
+def energy_mask(amplitude: torch.Tensor, alpha: float, T: int) -> torch.Tensor:
+    """Minimal set of top-amplitude frequencies whose cumulative energy reaches alpha (Sec. 3.1).
+
+    amplitude: (T//2+1,) averaged amplitude spectrum. Energy of bin k (ours, Parseval):
+    w_k * amplitude_k^2 with ``parseval_weights``. Bins are taken in order of decreasing amplitude
+    (ties: lower frequency first) until the kept share of the total energy is >= alpha.
+    Returns a bool mask (T//2+1,).
+    """
+    w = parseval_weights(T).to(amplitude)
+    e = w * amplitude.float() ** 2
+    n = e.numel()
+    # stable descending sort by amplitude; ties keep the lower frequency first
+    order = sorted(range(n), key=lambda k: (-float(amplitude[k]), k))
+    total = float(e.sum())
+    mask = torch.zeros(n, dtype=torch.bool)
+    if total <= 0.0:
+        mask[0] = True  # a silent spectrum: keep DC only
+        return mask
+    acc = 0.0
+    for k in order:
+        mask[k] = True
+        acc += float(e[k])
+        if acc >= alpha * total * (1 - 1e-9):
+            break
+    return mask
+
+
+class FourierFilter(nn.Module):
+    """RFFT along the physical step axis tau with a frequency mask from dataset-averaged amplitudes.
+
+    Spectrum averaging (ours, written down as the issue asks): in training mode every forward pass
+    measures the amplitude |RFFT(h_in)| averaged over batch and channels (one mask shared by all
+    channels, as Koopa does) and folds it into an exponential moving average (momentum 0.99; the first
+    batches use a plain running mean, so early values are not biased to the init). The mask is
+    recomputed from that average; in eval mode the average, and so the mask, is frozen: the checkpoint
+    stores it (buffer ``amplitude`` and the mask in config.json), and inference never changes it.
+
+    X_inv = IRFFT(mask * RFFT(h_in)), X_var = h_in - X_inv, so X_inv + X_var == h_in exactly.
+    """
+
+    def __init__(self, T: int, alpha: float = 0.85, momentum: float = 0.99):
+        super().__init__()
+        self.T, self.alpha, self.momentum = T, alpha, momentum
+        n = T // 2 + 1
+        self.register_buffer("amplitude", torch.ones(n))
+        self.register_buffer("count", torch.zeros((), dtype=torch.long))
+        self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T))
+
+    @torch.no_grad()
+    def update(self, spec: torch.Tensor) -> None:
+        amp = spec.abs().float().mean(dim=(0, 2))  # (T//2+1,): averaged over batch and channels
+        c = int(self.count)
+        m = min(self.momentum, c / (c + 1))
+        self.amplitude.mul_(m).add_((1 - m) * amp)
+        self.count.add_(1)
+        self.mask.copy_(energy_mask(self.amplitude, self.alpha, self.T).to(self.mask.device))
+
+    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        spec = torch.fft.rfft(h.float(), dim=1)  # (B, T//2+1, D)
+        if self.training:
+            self.update(spec)
+        x_inv = torch.fft.irfft(spec * self.mask.view(1, -1, 1), n=self.T, dim=1).to(h.dtype)
+        return x_inv, h - x_inv
+
+
+def _mlp(i: int, hidden: int, o: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(i, hidden), nn.GELU(), nn.Linear(hidden, o))
+
+
+class InvariantBranch(nn.Module):
+    """h_inv = D_inv(E_inv(X_inv) K_inv): a global learnable Koopman matrix (Sec. 3.2, SKO branch).
+
+    K_inv (koopman_dim x koopman_dim) right-multiplies each step's lifted state, g(a_tau) K_inv ~ g(a_tau+1):
+    one step tau -> tau+1 in the lifted space. Initialised orthogonal (ours).
+    """
+
+    def __init__(self, D: int, k: int):
+        super().__init__()
+        self.E_inv = _mlp(D, D, k)
+        self.K_inv = nn.Parameter(torch.empty(k, k))
+        nn.init.orthogonal_(self.K_inv)
+        self.D_inv = _mlp(k, D, D)
+
+    def forward(self, x_inv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        z = self.E_inv(x_inv)
+        return self.D_inv(z @ self.K_inv), z
+
+    def recon_loss(self, x_inv: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Optional Koopman reconstruction loss (ours): the decoded path reproduces X_inv,
+        D_inv(E_inv(X_inv)) ~ X_inv, and one K_inv step lands on the next step, D_inv(z_tau K_inv) ~ X_inv[tau+1]."""
+        target = x_inv.detach()
+        rec = F.mse_loss(self.D_inv(z), target)
+        adv = F.mse_loss(self.D_inv(z[:, :-1] @ self.K_inv), target[:, 1:])
+        return rec + adv
+
+
+class VariantBranch(nn.Module):
+    """h_var = D_var(E_var(X_var) K_loc): localized DMD over sliding windows of tau_w steps (Sec. 3.2, Eq. 4)."""
+
+    def __init__(self, D: int, d: int, tau_w: int, lam: float, solver: str):
+        super().__init__()
+        self.E_var = _mlp(D, D, d)
+        self.D_var = _mlp(d, D, D)
+        self.tau_w, self.lam, self.solver = tau_w, lam, solver
+
+    def forward(self, x_var: torch.Tensor) -> torch.Tensor:
+        Z = self.E_var(x_var)  # (B, T, d): Z_tau = E_var(x_var^(tau))
+        return self.D_var(localized_dmd(Z, self.tau_w, self.lam, self.solver))
+
+
+class HybridKoopmanFFN(nn.Module):
+    """The HKFFN: filter, two Koopman branches, two projections. Returns (v_inv, v_var, aux)."""
+
+    def __init__(self, D: int, out_dim: int, T: int, alpha: float, momentum: float, koopman_dim: int,
+                 dynamic_dim: int, tau_w: int, lam: float, solver: str, zero_init: bool = True):
+        super().__init__()
+        self.filter = FourierFilter(T, alpha, momentum)
+        self.inv = InvariantBranch(D, koopman_dim)
+        self.var = VariantBranch(D, dynamic_dim, tau_w, lam, solver)
+        self.Proj_inv = nn.Linear(D, out_dim)
+        self.Proj_var = nn.Linear(D, out_dim)
+        if zero_init:  # as DiT's final layer: a fresh model predicts v = 0
+            for p in (self.Proj_inv, self.Proj_var):
+                nn.init.zeros_(p.weight)
+                nn.init.zeros_(p.bias)
+
+    def forward(self, h_in: torch.Tensor, want_recon: bool = False):
+        x_inv, x_var = self.filter(h_in)
+        h_inv, z = self.inv(x_inv)
+        h_var = self.var(x_var)
+        v_inv, v_var = self.Proj_inv(h_inv), self.Proj_var(h_var)
+        aux = {"recon": self.inv.recon_loss(x_inv, z)} if want_recon else {}
+        return v_inv, v_var, aux
+
+
+def count_params(m: nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())
+
+
+__all__ = ["FourierFilter", "HybridKoopmanFFN", "InvariantBranch", "VariantBranch", "energy_mask",
+           "parseval_weights", "count_params"]

@@ -1,0 +1,120 @@
+"""Fused co-training objective (paper Sec. 3.3, Algorithm E.1, appendix B).
+
+    L_total = L_FM + L_CT + L_decoupled + L_reg                                     (Eq. 5)
+OT flow matching path X_t = t X_1 + (1 - t) X_0, X_0 ~ N(0, I) noise, X_1 data.
+Batch split: the first round(B * r_ct) samples are the consistency (CT) part, the rest plain FM.
+    L_FM  = |v(X_t, t) - (X_1 - X_0)|^2                                             (Eq. 6)
+CT part (ours, following ManiFlow): t in {0, 0.1, ..., 0.9}, dt ~ U(0, 1), t' = min(t + dt, 1),
+the same X_0 for X_t and X_t'; the EMA teacher gives
+    v_target = (X_t' + (1 - t') v_ema(X_t', t') - X_t) / (1 - t)                   (Eq. 7)
+    L_CT = |v(X_t, t) - v_target|^2
+    L_decoupled = lambda_dec (L_CT_inv + L_inv_cross + L_var_flow)                  (Eqs. 8-10)
+        L_CT_inv    = |v_inv(X_t, t) - v_inv_ema(X_t, t)|^2
+        L_inv_cross = |v_inv(X_t, t) - v_inv_ema(X_t', t')|^2
+        L_var_flow  = |v_var(X_t, t) - v_var_ema(X_t, t)|^2
+    L_reg (appendix B, Eqs. B1-B4), L1 on v_inv of the CT part:
+        lambda_temporal |v_inv - v_inv_ema(X_t', t')|                   (across flow time)
+      + lambda_temporal |d_tau v_inv - d_tau v_inv_ema(X_t', t')|       (change rate along tau)
+      + lambda_spatial  |v_inv - mean_batch(v_inv)|                     (batch mean held fixed: ours)
+The model is conditioned on dt as its event variable: FM samples get dt = 0, CT samples their dt,
+and the teacher at t' the same dt. Every |.|^2 and |.| is a mean over elements.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .config import TrainConfig
+from .model import KoopmanFlowNet
+
+
+def split_batch(B: int, r_ct: float) -> int:
+    """Size of the consistency part: round(B * r_ct), the first samples of the (shuffled) batch."""
+    return int(round(B * r_ct))
+
+
+def sample_fm_t(n: int, dist: str, gen: torch.Generator | None = None, device="cpu") -> torch.Tensor:
+    if dist == "uniform":
+        return torch.rand(n, generator=gen, device=device)
+    # ManiFlow: t ~ Beta(1, 1.5) scaled by 0.999; via inverse CDF, 1 - (1 - u)^(1/1.5)
+    u = torch.rand(n, generator=gen, device=device)
+    return 0.999 * (1.0 - (1.0 - u) ** (1.0 / 1.5))
+
+
+def sample_ct_times(n: int, gen: torch.Generator | None = None, device="cpu") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """t in {0, 0.1, ..., 0.9}, dt ~ U(0, 1), t' = min(t + dt, 1). Returns (t, dt, t')."""
+    t = torch.randint(0, 10, (n,), generator=gen, device=device).float() / 10.0
+    dt = torch.rand(n, generator=gen, device=device)
+    return t, dt, torch.clamp(t + dt, max=1.0)
+
+
+def interpolate(x0: torch.Tensor, x1: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """X_t = t X_1 + (1 - t) X_0 (OT path)."""
+    tt = t.view(-1, *([1] * (x1.dim() - 1)))
+    return tt * x1 + (1 - tt) * x0
+
+
+def ct_target(x_t: torch.Tensor, t: torch.Tensor, x_t2: torch.Tensor, t2: torch.Tensor, v_ema_t2: torch.Tensor) -> torch.Tensor:
+    """Eq. 7: v_target = (X_t' + (1 - t') v_ema(X_t', t') - X_t) / (1 - t); t < 1 always."""
+    s = lambda a: a.view(-1, *([1] * (x_t.dim() - 1)))  # noqa: E731
+    return (x_t2 + s(1 - t2) * v_ema_t2 - x_t) / s(1 - t)
+
+
+def reg_loss(v_inv: torch.Tensor, v_inv_next: torch.Tensor, lambda_temporal: float, lambda_spatial: float) -> dict[str, torch.Tensor]:
+    """Appendix B: the three L1 terms on v_inv (B, T, A) against the teacher's v_inv at t + dt."""
+    mu = v_inv.mean(dim=0, keepdim=True).detach()
+    return {
+        "temp_diff": lambda_temporal * F.l1_loss(v_inv, v_inv_next),
+        "change_rate": lambda_temporal * F.l1_loss(v_inv.diff(dim=1), v_inv_next.diff(dim=1)),
+        "spatial": lambda_spatial * F.l1_loss(v_inv, mu),
+    }
+
+
+def _take(obs: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]:
+    return {k: v[sl] for k, v in obs.items()}
+
+
+def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, torch.Tensor], x1: torch.Tensor,
+               cfg: TrainConfig, gen: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """One step's total loss and its parts. obs and x1 normalised; x1 (B, T, A)."""
+    B, dev = x1.shape[0], x1.device
+    n_ct = split_batch(B, cfg.r_ct)
+    x0 = torch.randn(x1.shape, generator=gen, device=dev)
+
+    # FM part: t from the configured distribution, dt = 0
+    t_fm = sample_fm_t(B - n_ct, cfg.fm_t_dist, gen, dev)
+    # CT part
+    t_ct, dt_ct, t2_ct = sample_ct_times(n_ct, gen, dev)
+    t = torch.cat([t_ct, t_fm])
+    dt = torch.cat([dt_ct, torch.zeros_like(t_fm)])
+    x_t = interpolate(x0, x1, t)
+
+    want_recon = model.cfg.koopman_recon and model.has_hkffn
+    c, tok = model.encode_obs(obs)
+    out = model.velocity(x_t, t, dt, c, tok, want_recon=want_recon)
+    parts: dict[str, torch.Tensor] = {}
+    parts["fm"] = F.mse_loss(out.v[n_ct:], (x1 - x0)[n_ct:])
+
+    if n_ct > 0:
+        xt_c, x1_c, x0_c = x_t[:n_ct], x1[:n_ct], x0[:n_ct]
+        x_t2 = interpolate(x0_c, x1_c, t2_ct)
+        with torch.no_grad():
+            tc, ttok = teacher.encode_obs(_take(obs, slice(0, n_ct)))
+            te2 = teacher.velocity(x_t2, t2_ct, dt_ct, tc, ttok)
+            target = ct_target(xt_c, t_ct, x_t2, t2_ct, te2.v)
+            te1 = teacher.velocity(xt_c, t_ct, dt_ct, tc, ttok) if (model.has_hkffn and cfg.use_decoupled) else None
+        if cfg.use_ct:
+            parts["ct"] = F.mse_loss(out.v[:n_ct], target)
+        if model.has_hkffn:
+            v_inv, v_var = out.v_inv[:n_ct], out.v_var[:n_ct]
+            if cfg.use_decoupled:
+                parts["ct_inv"] = cfg.lambda_dec * F.mse_loss(v_inv, te1.v_inv)
+                parts["inv_cross"] = cfg.lambda_dec * F.mse_loss(v_inv, te2.v_inv)
+                parts["var_flow"] = cfg.lambda_dec * F.mse_loss(v_var, te1.v_var)
+            if cfg.use_reg:
+                parts.update(reg_loss(v_inv, te2.v_inv, cfg.lambda_temporal, cfg.lambda_spatial))
+    if want_recon and out.recon is not None:
+        parts["recon"] = cfg.lambda_recon * out.recon
+    total = sum(parts.values())
+    return total, {k: float(v.detach()) for k, v in parts.items()}

@@ -1,0 +1,98 @@
+"""KoopmanFlowNet: observation encoders + DiT backbone + readout (HKFFN, linear or MLP).
+
+The network predicts the flow velocity v(X_t, t, dt | obs) over a chunk of T action steps.
+- koopmanflow: terminal HKFFN, v = v_inv + v_var (paper Eq. 3)
+- fm, cfm: the same backbone with DiT's linear readout (monolithic v)
+- mlp_readout: the ablation where the HKFFN is replaced by an MLP of similar size
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+
+from .config import ModelConfig
+from .dit import DiTBlock, FinalNorm, GaussianFourier, sinusoidal_embedding
+from .encoders import ObsEncoder
+from .hkffn import HybridKoopmanFFN
+
+
+@dataclass
+class VelocityOut:
+    v: torch.Tensor
+    v_inv: torch.Tensor | None = None
+    v_var: torch.Tensor | None = None
+    recon: torch.Tensor | None = None
+
+
+class KoopmanFlowNet(nn.Module):
+    def __init__(self, cfg: ModelConfig, obs_spec: dict[str, dict], action_dim: int):
+        super().__init__()
+        cfg.validate()
+        self.cfg, self.action_dim = cfg, action_dim
+        D, T = cfg.d_model, cfg.horizon
+        self.obs_encoder = ObsEncoder(cfg, obs_spec)
+        self.action_in = nn.Linear(action_dim, D)
+        self.t_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
+        self.dt_fourier = GaussianFourier(cfg.fourier_dim, cfg.fourier_scale)
+        self.dt_mlp = nn.Sequential(nn.Linear(cfg.fourier_dim, D), nn.SiLU(), nn.Linear(D, D))
+
+        def hk(out_dim: int, zero_init: bool) -> HybridKoopmanFFN:
+            return HybridKoopmanFFN(D, out_dim, T, cfg.alpha, cfg.spectrum_momentum, cfg.koopman_dim,
+                                    cfg.dynamic_dim, cfg.window, cfg.dmd_lambda, cfg.dmd_solver, zero_init)
+
+        in_block_hk = cfg.has_hkffn and cfg.hkffn_blocks == "all"
+        self.blocks = nn.ModuleList(
+            DiTBlock(D, cfg.n_heads, cfg.mlp_ratio, ffn=hk(D, False) if in_block_hk else None)
+            for _ in range(cfg.n_layers))
+        self.final = FinalNorm(D)
+        if cfg.has_hkffn:
+            self.readout = hk(action_dim, True)
+        elif cfg.method == "mlp_readout":
+            h = int(D * cfg.mlp_ratio)
+            self.readout = nn.Sequential(nn.Linear(D, h), nn.GELU(), nn.Linear(h, action_dim))
+            nn.init.zeros_(self.readout[-1].weight)
+            nn.init.zeros_(self.readout[-1].bias)
+        else:
+            self.readout = nn.Linear(D, action_dim)
+            nn.init.zeros_(self.readout.weight)
+            nn.init.zeros_(self.readout.bias)
+
+    @property
+    def has_hkffn(self) -> bool:
+        return self.cfg.has_hkffn
+
+    def encode_obs(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """c_obs (B, D) and the dense observation tokens (B, L, D); computed once per chunk."""
+        return self.obs_encoder(obs)
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, dt: torch.Tensor, c_obs: torch.Tensor,
+                 tokens: torch.Tensor, want_recon: bool = False) -> VelocityOut:
+        """v(X_t, t, dt) for X_t (B, T, A), t and dt (B,)."""
+        if self.cfg.method == "fm":
+            dt = torch.zeros_like(dt)  # monolithic FM learns the instantaneous velocity only
+        D = self.cfg.d_model
+        cond = c_obs + self.t_mlp(sinusoidal_embedding(t, D)) + self.dt_mlp(self.dt_fourier(dt))
+        x = self.action_in(x_t)
+        for blk in self.blocks:
+            x = blk(x, cond, tokens)
+        h_in = self.final(x, cond)  # h_in (B, T, D), the HKFFN's input
+        if self.cfg.has_hkffn:
+            v_inv, v_var, aux = self.readout(h_in, want_recon=want_recon)
+            return VelocityOut(v_inv + v_var, v_inv, v_var, aux.get("recon"))
+        return VelocityOut(self.readout(h_in))
+
+    def forward(self, obs: dict[str, torch.Tensor], x_t: torch.Tensor, t: torch.Tensor, dt: torch.Tensor) -> VelocityOut:
+        c, tok = self.encode_obs(obs)
+        return self.velocity(x_t, t, dt, c, tok)
+
+    def frequency_mask(self) -> list[bool] | None:
+        """The terminal HKFFN's frozen frequency mask (True = bin kept in X_inv)."""
+        if not self.cfg.has_hkffn:
+            return None
+        return [bool(b) for b in self.readout.filter.mask.tolist()]
+
+    def num_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())

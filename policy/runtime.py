@@ -1,0 +1,110 @@
+"""PolicyRuntime: a loaded checkpoint behind a numpy-in / numpy-out ``predict``, for the server.
+
+    rt = PolicyRuntime.load("ckpts/bucket", device="cpu")
+    out = rt.predict({"agent_pos": (B, n_obs, S), "point_cloud": (B, n_obs, N, 3)}, nfe=1, seeds=[0, None])
+    out["actions"] (B, T, A) float32 in env units; out["energy_inv"], out["energy_var"] (B, T)
+
+``make_random_checkpoint`` writes an untrained model (for tests and benchmarks of the serving path).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .config import get_preset
+from .model import KoopmanFlowNet
+from .normalizer import Normalizer
+from .sampling import sample
+
+__all__ = ["PolicyRuntime", "make_random_checkpoint", "CheckpointError"]
+
+
+class PolicyRuntime:
+    def __init__(self, model: KoopmanFlowNet, config: dict[str, Any], device: str = "cpu"):
+        self.model, self.config, self.device = model, config, device
+        self.normalizer = Normalizer.from_dict(config["normalizer"])
+        self.name: str = config["name"]
+        self.obs_spec: dict[str, dict] = config["obs_spec"]
+        self.action_dim: int = int(config["action_dim"])
+        self.horizon: int = int(config["horizon"])
+        self.n_obs_steps: int = int(config["n_obs_steps"])
+        self.n_action_steps: int = int(config["n_action_steps"])
+        self.default_nfe: int = int(config["default_nfe"])
+        self.num_params: int = model.num_params()
+        self.freq_mask: list[bool] = config.get("frequency_mask") or []
+
+    @classmethod
+    def load(cls, ckpt_dir: str | Path, device: str = "cpu") -> "PolicyRuntime":
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise CheckpointError(f"device {device!r} was asked for but torch sees no CUDA device; use --device cpu")
+        model, cfg = load_checkpoint(ckpt_dir, device)
+        return cls(model, cfg, device)
+
+    def _noise(self, B: int, seeds: Sequence[int | None] | None) -> torch.Tensor:
+        shape = (self.horizon, self.action_dim)
+        if seeds is None or all(s is None for s in seeds):
+            return torch.randn((B, *shape), device=self.device)
+        if len(seeds) != B:
+            raise ValueError(f"seeds has {len(seeds)} entries for a batch of {B}")
+        rows = []
+        for s in seeds:
+            g = torch.Generator().manual_seed(int(s)) if s is not None else None
+            rows.append(torch.randn(shape, generator=g))
+        return torch.stack(rows).to(self.device)
+
+    @torch.inference_mode()
+    def predict(self, obs: dict[str, np.ndarray], nfe: int | None = None,
+                seeds: Sequence[int | None] | None = None) -> dict[str, np.ndarray]:
+        missing = set(self.obs_spec) - set(obs)
+        if missing:
+            raise ValueError(f"observation lacks {sorted(missing)}; the policy expects {sorted(self.obs_spec)}")
+        B = None
+        tens = {}
+        for k, spec in self.obs_spec.items():
+            a = np.asarray(obs[k])
+            want = (self.n_obs_steps, *spec["shape"])
+            if a.ndim != len(want) + 1 or tuple(a.shape[1:]) != want:
+                raise ValueError(f"obs[{k!r}] has shape {a.shape}, expected (B, {', '.join(map(str, want))})")
+            B = a.shape[0] if B is None else B
+            if a.shape[0] != B:
+                raise ValueError(f"obs[{k!r}] has batch {a.shape[0]}, other keys {B}")
+            tens[k] = self.normalizer.normalize(k, torch.from_numpy(np.ascontiguousarray(a)).to(self.device))
+        out = sample(self.model, tens, self._noise(B, seeds), nfe or self.default_nfe)
+        act = self.normalizer.unnormalize("action", out["actions"])
+        return {"actions": act.float().cpu().numpy(),
+                "energy_inv": out["energy_inv"].float().cpu().numpy(),
+                "energy_var": out["energy_var"].float().cpu().numpy()}
+
+    def warmup(self, iters: int = 3) -> None:
+        obs = {}
+        for k, spec in self.obs_spec.items():
+            dt = np.uint8 if spec.get("dtype") == "uint8" else np.float32
+            obs[k] = np.zeros((1, self.n_obs_steps, *spec["shape"]), dtype=dt)
+        for _ in range(iters):
+            self.predict(obs, seeds=[0])
+
+
+def make_random_checkpoint(out_dir: str | Path, obs_spec: dict[str, dict], action_dim: int, config: str = "tiny",
+                           name: str = "random", seed: int = 0, action_low: Sequence[float] | None = None,
+                           action_high: Sequence[float] | None = None) -> Path:
+    """An untrained model as a real checkpoint (weights random, output projections zero-initialised
+    by design are perturbed so actions are not constant). Normaliser: actions span [action_low, action_high]
+    (default [-1, 1]), observations pass through."""
+    torch.manual_seed(seed)
+    p = get_preset(config)
+    model = KoopmanFlowNet(p.model, obs_spec, action_dim)
+    with torch.no_grad():
+        for name_, prm in model.named_parameters():
+            if prm.abs().sum() == 0 and prm.dim() == 2:  # zero-init readouts: give an untrained but non-trivial field
+                prm.normal_(0.0, 0.02)
+    lo = list(map(float, action_low)) if action_low is not None else [-1.0] * action_dim
+    hi = list(map(float, action_high)) if action_high is not None else [1.0] * action_dim
+    norm = Normalizer({"action": {"min": lo, "max": hi}})
+    return save_checkpoint(out_dir, model.eval(), norm, obs_spec, name, p.default_nfe,
+                           training={"kind": "random-init", "seed": seed, "config": config},
+                           action_low=lo, action_high=hi)
