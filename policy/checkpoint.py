@@ -3,7 +3,7 @@ normaliser, observation and action spec, horizons, frequency mask, code revision
 and the SHA-256 of the weights). Never a pickle. Writes are atomic (a temp directory renamed into
 place), so a crash never leaves a half checkpoint that looks complete.
 
-Training state for resuming (online weights, optimizer moments, step, RNG) lives in ``train_state/``
+Training state for resuming (online weights, EMA weights, optimizer moments, step) lives in ``train_state/``
 inside the run directory, in safetensors + JSON too.
 """
 
@@ -114,8 +114,16 @@ def save_checkpoint(path: str | Path, model: KoopmanFlowNet, normalizer: Normali
     return path
 
 
-def read_config(path: str | Path) -> dict[str, Any]:
+def resolve(path: str | Path) -> Path:
+    """A checkpoint directory, or a kf-train run directory holding one in ``ckpt/``."""
     path = Path(path)
+    if not (path / CONFIG).exists() and (path / "ckpt" / CONFIG).exists():
+        return path / "ckpt"
+    return path
+
+
+def read_config(path: str | Path) -> dict[str, Any]:
+    path = resolve(path)
     cf = path / CONFIG
     if not path.is_dir():
         raise CheckpointError(f"no checkpoint directory at {path}: expected a folder with {WEIGHTS} and {CONFIG} (made by kf-train)")
@@ -134,7 +142,7 @@ def read_config(path: str | Path) -> dict[str, Any]:
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[KoopmanFlowNet, dict[str, Any]]:
     """Load and verify a checkpoint; returns the model in eval mode and its config dict."""
-    path = Path(path)
+    path = resolve(path)
     cfg = read_config(path)
     wf = path / WEIGHTS
     want = cfg.get("weights_sha256")
@@ -163,7 +171,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[KoopmanFlowN
 # ---- training state (resume) ----
 
 def save_train_state(run_dir: str | Path, model: torch.nn.Module, ema_model: torch.nn.Module, opt: torch.optim.Optimizer,
-                     meta: dict[str, Any], torch_rng: torch.Tensor) -> None:
+                     meta: dict[str, Any]) -> None:
     tensors: dict[str, torch.Tensor] = {}
     for k, v in _state(model).items():
         tensors[f"online.{k}"] = v
@@ -173,7 +181,6 @@ def save_train_state(run_dir: str | Path, model: torch.nn.Module, ema_model: tor
     for pid, st in osd["state"].items():
         for name, val in st.items():
             tensors[f"opt.{pid}.{name}"] = torch.as_tensor(val).detach().cpu().contiguous()
-    tensors["rng.torch"] = torch_rng.cpu().contiguous()
     groups = [{k: v for k, v in g.items()} for g in osd["param_groups"]]
 
     def write(d: Path) -> None:
@@ -181,6 +188,14 @@ def save_train_state(run_dir: str | Path, model: torch.nn.Module, ema_model: tor
         (d / "state.json").write_text(json.dumps({"param_groups": groups, **meta}, indent=1))
 
     _atomic_dir(Path(run_dir) / "train_state", write)
+
+
+def read_train_meta(run_dir: str | Path) -> dict[str, Any]:
+    d = Path(run_dir) / "train_state"
+    try:
+        return json.loads((d / "state.json").read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"cannot resume from {d} ({e}); delete it to start over") from e
 
 
 def load_train_state(run_dir: str | Path, model: torch.nn.Module, ema_model: torch.nn.Module, opt: torch.optim.Optimizer):
@@ -198,4 +213,4 @@ def load_train_state(run_dir: str | Path, model: torch.nn.Module, ema_model: tor
             _, pid, name = k.split(".", 2)
             state.setdefault(int(pid), {})[name] = v
     opt.load_state_dict({"state": state, "param_groups": meta.pop("param_groups")})
-    return meta, tensors["rng.torch"]
+    return meta

@@ -129,6 +129,9 @@ class TrainConfig:
     ema_max_decay: float = 0.9999
     ema_power: float = 0.75
     """EMA decay = min(ema_max_decay, 1 - (1 + step)^-ema_power) (ManiFlow's schedule)."""
+    mask_warmup_steps: int = -1
+    """steps during which the HKFFN frequency mask follows the spectrum EMA, then frozen (ours);
+    -1: 10% of the steps."""
     val_fraction: float = 0.05
     """fraction of episodes held out for validation (at least one when there are >= 2)."""
     log_every: int = 20
@@ -158,13 +161,13 @@ def _preset(name: str) -> Preset:
         return Preset(
             ModelConfig(d_model=64, n_layers=2, n_heads=4, state_hidden=64, pc_hidden=(16, 32), pc_num_tokens=8,
                         image_channels=(8, 16, 16), fourier_dim=16, koopman_dim=32, dynamic_dim=32),
-            TrainConfig(batch_size=64, steps=400, lr=1e-3, warmup_steps=20, ckpt_every=200),
+            TrainConfig(batch_size=64, steps=400, lr=2e-3, warmup_steps=20, ckpt_every=200),
         )
     if name == "small":
         return Preset(
-            ModelConfig(d_model=128, n_layers=4, n_heads=4, state_hidden=128, pc_hidden=(32, 64, 128), pc_num_tokens=32,
+            ModelConfig(d_model=128, n_layers=4, n_heads=4, state_hidden=128, pc_hidden=(32, 64), pc_num_tokens=32,
                         koopman_dim=64, dynamic_dim=128),
-            TrainConfig(batch_size=128, steps=6000, lr=3e-4, warmup_steps=200, ckpt_every=500),
+            TrainConfig(batch_size=128, steps=3000, lr=5e-4, warmup_steps=100, ckpt_every=250),
         )
     if name == "small-h16":
         p = _preset("small")

@@ -24,8 +24,9 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> float:
         d = ema_decay(self.step, self.max_decay, self.power)
-        for pe, p in zip(self.model.parameters(), model.parameters()):
-            pe.mul_(d).add_(p.detach(), alpha=1.0 - d)
+        pe = list(self.model.parameters())
+        torch._foreach_mul_(pe, d)
+        torch._foreach_add_(pe, [p.detach() for p in model.parameters()], alpha=1.0 - d)
         for be, b in zip(self.model.buffers(), model.buffers()):
             be.copy_(b)
         self.step += 1

@@ -64,6 +64,8 @@ class FourierFilter(nn.Module):
     batches use a plain running mean, so early values are not biased to the init). The mask is
     recomputed from that average; in eval mode the average, and so the mask, is frozen: the checkpoint
     stores it (buffer ``amplitude`` and the mask in config.json), and inference never changes it.
+    Because a change of mask changes the split abruptly (we saw the loss jump when it did), training
+    freezes the mask after a warm-up (``TrainConfig.mask_warmup_steps``, ours): ``freeze()``.
 
     X_inv = IRFFT(mask * RFFT(h_in)), X_var = h_in - X_inv, so X_inv + X_var == h_in exactly.
     """
@@ -75,6 +77,10 @@ class FourierFilter(nn.Module):
         self.register_buffer("amplitude", torch.ones(n))
         self.register_buffer("count", torch.zeros((), dtype=torch.long))
         self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T))
+        self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
+
+    def freeze(self) -> None:
+        self.frozen.fill_(True)
 
     @torch.no_grad()
     def update(self, spec: torch.Tensor) -> None:
@@ -86,8 +92,8 @@ class FourierFilter(nn.Module):
         self.mask.copy_(energy_mask(self.amplitude, self.alpha, self.T).to(self.mask.device))
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        spec = torch.fft.rfft(h.float(), dim=1)  # (B, T//2+1, D)
-        if self.training:
+        spec = torch.fft.rfft(h if h.dtype == torch.float64 else h.float(), dim=1)  # (B, T//2+1, D)
+        if self.training and not bool(self.frozen):
             self.update(spec)
         x_inv = torch.fft.irfft(spec * self.mask.view(1, -1, 1), n=self.T, dim=1).to(h.dtype)
         return x_inv, h - x_inv

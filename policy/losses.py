@@ -67,7 +67,7 @@ def reg_loss(v_inv: torch.Tensor, v_inv_next: torch.Tensor, lambda_temporal: flo
     return {
         "temp_diff": lambda_temporal * F.l1_loss(v_inv, v_inv_next),
         "change_rate": lambda_temporal * F.l1_loss(v_inv.diff(dim=1), v_inv_next.diff(dim=1)),
-        "spatial": lambda_spatial * F.l1_loss(v_inv, mu),
+        "spatial": lambda_spatial * F.l1_loss(v_inv, mu.expand_as(v_inv)),
     }
 
 

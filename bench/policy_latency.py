@@ -1,0 +1,115 @@
+"""Batch-1 CPU latency of KoopmanFlow against its baselines, and the DMD Gram form against a naive solve.
+
+    python bench/policy_latency.py [--configs small paper] [--reps 30] [--threads 2]
+
+Per config, in one run (interleaved rounds, medians, so machine noise hits every variant alike):
+  koopmanflow NFE 1, the same backbone without HKFFN (cfm) at NFE 1, fm at NFE 10;
+  localized DMD over the chunk in the push-through Gram form vs. the naive d x d closed form.
+Writes results/bench_policy.json with hkffn_overhead_ratio, speedup_vs_fm10, dmd_gram_speedup per config.
+Targets (issue 2): hkffn_overhead_ratio <= 1.25, speedup_vs_fm10 >= 6.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from koopmanflow.policy.config import get_preset
+from koopmanflow.policy.dmd import apply_k_loc, k_loc_naive, window_starts
+from koopmanflow.policy.model import KoopmanFlowNet
+from koopmanflow.policy.sampling import sample
+
+SPEC = {"agent_pos": {"shape": [32], "dtype": "float32"}, "point_cloud": {"shape": [512, 3], "dtype": "float32"}}
+ACTION_DIM = 26
+
+
+def _timer(fn, reps: int) -> list[float]:
+    out = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t) * 1e3)
+    return out
+
+
+def bench_config(name: str, reps: int) -> dict:
+    variants = {"koopmanflow_nfe1": (name, 1), "no_hkffn_nfe1": (f"{name}:cfm", 1), "fm_nfe10": (f"{name}:fm", 10)}
+    fns = {}
+    torch.manual_seed(0)
+    params = {}
+    for key, (cfg, nfe) in variants.items():
+        p = get_preset(cfg)
+        m = KoopmanFlowNet(p.model, SPEC, ACTION_DIM).eval()
+        params[key] = m.num_params()
+        T, S = p.model.horizon, p.model.n_obs_steps
+        obs = {"agent_pos": torch.randn(1, S, 32), "point_cloud": torch.randn(1, S, 512, 3)}
+        x0 = torch.randn(1, T, ACTION_DIM)
+        fns[key] = (lambda m=m, obs=obs, x0=x0, nfe=nfe: sample(m, obs, x0, nfe))
+    # the DMD step alone, on the variant branch's latents of this config
+    p = get_preset(name)
+    T, d, w = p.model.horizon, p.model.dynamic_dim, p.model.window
+    Z = torch.randn(1, T, d)
+    win = Z.unfold(1, w, 1)
+    st = window_starts(T, w)
+    X, Y = win[:, st, :, :-1], win[:, st, :, 1:]
+
+    def dmd_gram():
+        return apply_k_loc(X, Y, Z.unsqueeze(-1), p.model.dmd_lambda)
+
+    def dmd_naive():
+        return k_loc_naive(X.double(), Y.double(), p.model.dmd_lambda) @ Z.double().unsqueeze(-1)
+
+    assert torch.allclose(dmd_gram().double(), dmd_naive(), rtol=1e-4, atol=1e-5)
+    fns["dmd_gram"], fns["dmd_naive"] = dmd_gram, dmd_naive
+    with torch.inference_mode():
+        for f in fns.values():  # warm-up
+            for _ in range(3):
+                f()
+        times = {k: [] for k in fns}
+        rounds = 5
+        for _ in range(rounds):  # interleave variants so drift of the machine hits all
+            for k, f in fns.items():
+                times[k] += _timer(f, max(1, reps // rounds) * (5 if k.startswith("dmd") else 1))
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {
+        "params": params,
+        "median_ms": {k: round(v, 4) for k, v in med.items()},
+        "p90_ms": {k: round(sorted(v)[int(0.9 * (len(v) - 1))], 4) for k, v in times.items()},
+        "hkffn_overhead_ratio": round(med["koopmanflow_nfe1"] / med["no_hkffn_nfe1"], 3),
+        "speedup_vs_fm10": round(med["fm_nfe10"] / med["koopmanflow_nfe1"], 3),
+        "dmd_gram_speedup": round(med["dmd_naive"] / med["dmd_gram"], 3),
+        "horizon": T, "dynamic_dim": d, "tau_w": w,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--configs", nargs="+", default=["small", "small-h16", "paper"])
+    ap.add_argument("--reps", type=int, default=30)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default="results/bench_policy.json")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    res = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": a.threads, "torch": torch.__version__},
+           "configs": {}}
+    for c in a.configs:
+        print(f"[bench_policy] {c} ...", flush=True)
+        r = bench_config(c, a.reps)
+        res["configs"][c] = r
+        print(f"  {json.dumps({k: r[k] for k in ('hkffn_overhead_ratio', 'speedup_vs_fm10', 'dmd_gram_speedup')})} "
+              f"median ms {r['median_ms']}", flush=True)
+    res["targets"] = {"hkffn_overhead_ratio": "<= 1.25", "speedup_vs_fm10": ">= 6"}
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,266 @@
+"""kf-train: fused co-training of a KoopmanFlow policy (or a baseline) on a zarr replay buffer.
+
+    kf-train --data data/bucket.zarr --config small --out runs/bucket
+    torchrun --nproc_per_node 2 -m koopmanflow.policy.train --data ... --config small --out ...   # data parallel
+
+Seeded and resumable: the run directory keeps ``train_state/`` (online + EMA weights, optimizer,
+step); the same command continues where a cut-off run stopped. Every random draw of step k comes
+from (seed, k, rank), so a resumed run is the run that was not cut. Outputs: ``ckpt/`` (the EMA
+weights as a checkpoint, what kf-serve loads), ``losses.json`` (train loss parts and validation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from .checkpoint import CheckpointError, load_train_state, read_train_meta, save_checkpoint, save_train_state
+from .config import ConfigError, Preset, get_preset, override, to_dict
+from .dataset import SequenceSampler, load_replay_buffer, split_episodes
+from .ema import EMA
+from .losses import fused_loss
+from .model import KoopmanFlowNet
+from .normalizer import Normalizer
+from .sampling import sample
+
+
+class LossModule(nn.Module):
+    """Wraps the model so DistributedDataParallel sees the whole loss computation as its forward."""
+
+    def __init__(self, model: KoopmanFlowNet):
+        super().__init__()
+        self.model = model
+
+    def forward(self, teacher, obs, x1, cfg, gen):
+        return fused_loss(self.model, teacher, obs, x1, cfg, gen)
+
+
+def apply_overrides(p: Preset, items: list[str]) -> Preset:
+    """``model.alpha=0.9``, ``train.r_ct=0.25``, ``default_nfe=2`` (values parsed as JSON, else text)."""
+    for it in items:
+        key, sep, val = it.partition("=")
+        if not sep:
+            raise ConfigError(f"--set expects KEY=VALUE, got {it!r}")
+        try:
+            v = json.loads(val)
+        except json.JSONDecodeError:
+            v = val
+        if isinstance(v, list):
+            v = tuple(v)
+        part, _, field = key.partition(".")
+        if part == "model" and field:
+            p.model = override(p.model, **{field: v})
+        elif part == "train" and field:
+            p.train = override(p.train, **{field: v})
+        elif key == "default_nfe":
+            p.default_nfe = int(v)
+        else:
+            raise ConfigError(f"--set key {key!r} must be model.<field>, train.<field> or default_nfe")
+    p.model.validate()
+    p.train.validate()
+    return p
+
+
+def _to_torch(batch: dict[str, np.ndarray], norm: Normalizer, device) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    obs = {k: norm.normalize(k, torch.from_numpy(v).to(device)) for k, v in batch.items() if k != "action"}
+    return obs, norm.normalize("action", torch.from_numpy(batch["action"]).to(device))
+
+
+@torch.no_grad()
+def evaluate(model: KoopmanFlowNet, sampler: SequenceSampler, norm: Normalizer, nfe: int, device, seed: int, n: int = 256) -> float:
+    """MSE of sampled chunks against the demonstrations (normalised action space), fixed draws."""
+    rng = np.random.default_rng(seed)
+    batch = sampler.get(rng.integers(0, len(sampler), min(n, len(sampler))))
+    obs, x1 = _to_torch(batch, norm, device)
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    noise = torch.randn(x1.shape, generator=g).to(device)
+    was = model.training
+    model.eval()
+    out = sample(model, obs, noise, nfe)
+    model.train(was)
+    return float(((out["actions"] - x1) ** 2).mean())
+
+
+def _lr_lambda(warmup: int, total: int):
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        prog = min(1.0, (step - warmup) / max(1, total - warmup))
+        return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * prog))  # cosine down to 10%
+    return f
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(path.suffix + f".tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def train(data: str | Path, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
+          seed: int | None = None, device: str = "cpu", overrides: list[str] | None = None, name: str | None = None,
+          obs_keys: list[str] | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train (or resume) a run; returns the summary written to ``losses.json``."""
+    p = apply_overrides(get_preset(config), overrides or [])
+    tc, mc = p.train, p.model
+    if steps is not None:
+        tc.steps = steps
+    if batch_size is not None:
+        tc.batch_size = batch_size
+    if seed is not None:
+        tc.seed = seed
+    tc.validate()
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        import torch.distributed as dist
+        dist.init_process_group("gloo" if device == "cpu" else "nccl")
+        if device.startswith("cuda"):
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    torch.set_num_threads(max(1, tc.num_threads // world))
+    torch.manual_seed(tc.seed)
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    buf = load_replay_buffer(data, obs_keys)
+    obs_spec = buf.obs_spec()
+    train_eps, val_eps = split_episodes(buf.n_episodes, tc.val_fraction, tc.seed)
+    tr = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
+    va = SequenceSampler(buf, val_eps if len(val_eps) else train_eps, mc.n_obs_steps, mc.horizon)
+    fit_rows = np.concatenate([np.arange(*buf.episode_bounds(int(e))) for e in train_eps])
+    fit = {k: (a[fit_rows] if k != "point_cloud" else a[fit_rows[:: max(1, len(fit_rows) // 2000)]]) for k, a in buf.data.items()}
+    norm = Normalizer.fit(fit)
+
+    model = KoopmanFlowNet(mc, obs_spec, buf.action_dim).to(device).train()
+    ema = EMA(model, tc.ema_max_decay, tc.ema_power)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    run_cfg = {"config": config, "model": to_dict(mc), "train": to_dict(tc), "default_nfe": p.default_nfe,
+               "data": str(data), "obs_spec": obs_spec, "world_size": world}
+    history: dict[str, Any] = {"run": run_cfg, "train": [], "val": []}
+    start = 0
+    if (out / "train_state").exists():
+        saved = read_train_meta(out).get("run", {})
+        same = {k: saved.get(k) for k in ("model", "obs_spec")} == {k: run_cfg[k] for k in ("model", "obs_spec")}
+        if not same:
+            raise CheckpointError(f"{out} holds a run with another model config or observation spec; "
+                                  "use a new --out or delete it to start over")
+        meta = load_train_state(out, model, ema.model, opt)
+        start, ema.step = int(meta["step"]), int(meta["ema_step"])
+        if (out / "losses.json").exists():
+            history = json.loads((out / "losses.json").read_text())
+        norm = Normalizer.from_dict(meta["normalizer"])  # keep the normaliser the run started with
+    for g in opt.param_groups:
+        g.setdefault("initial_lr", tc.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(tc.warmup_steps, tc.steps), last_epoch=start - 1)
+
+    loss_mod: nn.Module = LossModule(model)
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+        loss_mod = DDP(loss_mod)
+
+    name = name or out.name
+    is_main = rank == 0
+
+    def checkpoint(step: int) -> None:
+        if not is_main:
+            return
+        val = {"step": step, "val_mse_nfe1": evaluate(ema.model, va, norm, 1, device, tc.seed)}
+        if p.default_nfe != 1:
+            val[f"val_mse_nfe{p.default_nfe}"] = evaluate(ema.model, va, norm, p.default_nfe, device, tc.seed)
+        history["val"].append(val)
+        training = {"steps": step, "config": config, "data": str(data), "seed": tc.seed, "world_size": world,
+                    "train_episodes": int(len(train_eps)), "val_episodes": int(len(val_eps)), **val}
+        save_checkpoint(out / "ckpt", ema.model, norm, obs_spec, name, p.default_nfe, training)
+        save_train_state(out, model, ema.model, opt, {"step": step, "ema_step": ema.step, "run": run_cfg,
+                                                      "normalizer": norm.to_dict()})
+        _write_json(out / "losses.json", history)
+
+    it = range(start, tc.steps)
+    bar = None
+    if progress and is_main:
+        from tqdm import tqdm
+        bar = tqdm(it, initial=start, total=tc.steps, desc=f"kf-train {config}", file=sys.stderr, dynamic_ncols=True)
+        it = bar
+    t0, acc, n_acc = time.time(), {}, 0
+    mask_warmup = tc.mask_warmup_steps if tc.mask_warmup_steps >= 0 else max(1, tc.steps // 10)
+    for step in it:
+        if step == mask_warmup or (step > mask_warmup and step == start):
+            for m in model.modules():
+                if hasattr(m, "freeze") and hasattr(m, "frozen"):
+                    m.freeze()
+        rng = np.random.default_rng([tc.seed, step, rank])
+        gen = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**62)))
+        obs, x1 = _to_torch(tr.sample(tc.batch_size, rng), norm, device)
+        if device != "cpu":
+            gen = torch.Generator(device=device).manual_seed(int(rng.integers(2**62)))
+        total, parts = loss_mod(ema.model, obs, x1, tc, gen)
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        opt.step()
+        sched.step()
+        ema.update(model)
+        for k, v in {"loss": float(total.detach()), **parts}.items():
+            acc[k] = acc.get(k, 0.0) + v
+        n_acc += 1
+        if (step + 1) % tc.log_every == 0 or step + 1 == tc.steps:
+            rec = {"step": step + 1, **{k: v / n_acc for k, v in acc.items()}, "grad_norm": float(gn),
+                   "lr": sched.get_last_lr()[0], "elapsed_s": time.time() - t0}
+            history["train"].append(rec)
+            if bar is not None:
+                bar.set_postfix(loss=f"{rec['loss']:.4f}")
+            acc, n_acc = {}, 0
+        if (step + 1) % tc.ckpt_every == 0 and step + 1 < tc.steps:
+            checkpoint(step + 1)
+    if start < tc.steps or not (out / "ckpt").exists():
+        checkpoint(tc.steps)
+    if world > 1:
+        import torch.distributed as dist
+        dist.barrier()
+        dist.destroy_process_group()
+    return history
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="kf-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, help="zarr replay buffer (DP3/ManiFlow layout), e.g. from kf-collect")
+    ap.add_argument("--config", default="small", help="tiny | small | small-h16 | paper, optionally :fm | :cfm | :mlp_readout")
+    ap.add_argument("--out", required=True, help="run directory (resumed if it holds train_state/)")
+    ap.add_argument("--steps", type=int, help="total optimizer steps (default: the config's)")
+    ap.add_argument("--batch-size", type=int)
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    ap.add_argument("--name", help="policy name served by kf-serve (default: the run directory's name)")
+    ap.add_argument("--obs-keys", nargs="+", help="observation keys to use (default: all in the dataset)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config field, e.g. model.alpha=0.9 train.r_ct=0.25 (repeatable)")
+    ap.add_argument("--no-progress", action="store_true")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        h = train(a.data, a.config, a.out, a.steps, a.batch_size, a.seed, a.device, a.set, a.name, a.obs_keys,
+                  progress=not a.no_progress)
+    except (ConfigError, CheckpointError, ValueError) as e:
+        print(f"kf-train: error: {e}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:
+        last = h["val"][-1] if h["val"] else {}
+        print(json.dumps({"out": str(a.out), "checkpoint": str(Path(a.out) / "ckpt"), **last}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

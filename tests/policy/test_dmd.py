@@ -1,0 +1,66 @@
+"""K_loc (paper Eq. 4) in push-through (Gram) and SVD form against the d x d closed form."""
+
+import torch
+
+from koopmanflow.policy.dmd import apply_k_loc, k_loc, k_loc_naive, localized_dmd, window_starts
+
+
+def _rel(a, b):
+    return float((a - b).norm() / b.norm())
+
+
+def test_gram_form_equals_naive_closed_form_float64():
+    g = torch.Generator().manual_seed(0)
+    X = torch.randn(128, 3, generator=g, dtype=torch.float64)
+    Y = torch.randn(128, 3, generator=g, dtype=torch.float64)
+    ref = k_loc_naive(X, Y, 1e-3)
+    assert _rel(k_loc(X, Y, 1e-3, "gram"), ref) < 1e-6
+    assert _rel(k_loc(X, Y, 1e-3, "svd"), ref) < 1e-6
+
+
+def test_batched_matches_per_item():
+    g = torch.Generator().manual_seed(1)
+    X = torch.randn(5, 7, 64, 3, generator=g, dtype=torch.float64)
+    Y = torch.randn(5, 7, 64, 3, generator=g, dtype=torch.float64)
+    K = k_loc(X, Y, 1e-3)
+    assert K.shape == (5, 7, 64, 64)
+    for i in (0, 4):
+        for j in (0, 6):
+            assert _rel(K[i, j], k_loc_naive(X[i, j], Y[i, j], 1e-3)) < 1e-6
+    Z = torch.randn(5, 7, 64, 2, generator=g, dtype=torch.float64)
+    assert _rel(apply_k_loc(X, Y, Z, 1e-3), K @ Z) < 1e-9
+
+
+def test_rank_deficient_X_stays_finite():
+    g = torch.Generator().manual_seed(2)
+    z = torch.randn(128, 1, generator=g, dtype=torch.float64)
+    X = z.repeat(1, 3)  # repeated columns: rank 1
+    Y = torch.randn(128, 3, generator=g, dtype=torch.float64)
+    for solver in ("gram", "svd"):
+        K = k_loc(X, Y, 1e-3, solver)
+        assert torch.isfinite(K).all()
+        assert _rel(K, k_loc_naive(X, Y, 1e-3)) < 1e-6
+    X0 = torch.zeros(16, 3, dtype=torch.float64)  # an all-zero window
+    assert torch.isfinite(k_loc(X0, Y[:16], 1e-3)).all()
+    Xf = X.float()  # also in float32 inputs (solved in float64 inside)
+    assert torch.isfinite(apply_k_loc(Xf, Y.float(), torch.randn(128, 1))).all()
+
+
+def test_localized_dmd_uses_centred_clamped_windows():
+    assert window_starts(4, 4).tolist() == [0, 0, 0, 0]
+    assert window_starts(16, 4).tolist() == [0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 12]
+    assert window_starts(3, 4).tolist() == [0, 0, 0]  # T < tau_w: one window of all steps
+    g = torch.Generator().manual_seed(3)
+    Z = torch.randn(2, 16, 8, generator=g, dtype=torch.float64)
+    out = localized_dmd(Z, 4, 1e-3)
+    tau = 9
+    s = int(window_starts(16, 4)[tau])
+    W = Z[1, s:s + 4].T  # d x tau_w
+    K = k_loc_naive(W[:, :-1], W[:, 1:], 1e-3)
+    assert _rel(out[1, tau], K @ Z[1, tau]) < 1e-8
+
+
+def test_localized_dmd_gradients_flow_and_are_finite():
+    Z = torch.randn(3, 4, 16, requires_grad=True)
+    localized_dmd(Z, 4, 1e-3).pow(2).sum().backward()
+    assert torch.isfinite(Z.grad).all() and Z.grad.abs().sum() > 0

@@ -1,0 +1,79 @@
+"""The Fourier filter (Sec. 3.1) and the HKFFN's two branches (Sec. 3.2, Eq. 3)."""
+
+import itertools
+
+import torch
+
+from koopmanflow.policy.hkffn import FourierFilter, HybridKoopmanFFN, energy_mask, parseval_weights
+
+
+def test_split_is_exact():
+    f = FourierFilter(16, alpha=0.85).train()
+    h = torch.randn(8, 16, 32)
+    x_inv, x_var = f(h)
+    # X_var = h_in - X_inv, so the sum is h_in up to one float32 rounding
+    assert torch.allclose(x_inv + x_var, h, rtol=0, atol=1e-6)
+    xd_inv, xd_var = f(h.double())
+    assert torch.allclose(xd_inv + xd_var, h.double(), rtol=0, atol=1e-14)
+    assert not torch.allclose(x_var, torch.zeros_like(x_var))  # a real split at T=16
+
+
+def _brute_force_minimal(amp, alpha, T):
+    e = parseval_weights(T) * amp ** 2
+    n = len(amp)
+    for size in range(1, n + 1):
+        for sub in itertools.combinations(range(n), size):
+            if float(e[list(sub)].sum()) >= alpha * float(e.sum()) * (1 - 1e-9):
+                return size
+    return n
+
+
+def test_mask_is_minimal_top_amplitude_set_reaching_alpha():
+    g = torch.Generator().manual_seed(0)
+    for T in (4, 7, 16):
+        for alpha in (0.5, 0.8, 0.85, 0.95):
+            amp = torch.rand(T // 2 + 1, generator=g) ** 3
+            m = energy_mask(amp, alpha, T)
+            e = parseval_weights(T) * amp ** 2
+            kept = float(e[m].sum()) / float(e.sum())
+            assert kept >= alpha - 1e-9
+            assert int(m.sum()) == _brute_force_minimal(amp, alpha, T)
+            # kept bins are the top-amplitude ones
+            assert float(amp[m].min()) >= float(amp[~m].max()) if (~m).any() else True
+
+
+def test_mask_hand_example():
+    # T=8: bins 0..4, weights 1,2,2,2,1. amplitudes -> energies 4*1, 1*2, 0.25*2, 0, 0 ; total 6.5
+    amp = torch.tensor([2.0, 1.0, 0.5, 0.0, 0.0])
+    assert energy_mask(amp, 0.6, 8).tolist() == [True, False, False, False, False]  # 4/6.5 = 0.615
+    assert energy_mask(amp, 0.9, 8).tolist() == [True, True, False, False, False]   # 6/6.5 = 0.923
+    assert energy_mask(amp, 0.95, 8).tolist() == [True, True, True, False, False]
+
+
+def test_spectrum_is_averaged_in_training_and_frozen_in_eval():
+    f = FourierFilter(16, alpha=0.85)
+    low = torch.sin(torch.linspace(0, 2 * torch.pi, 16))[None, :, None].repeat(4, 1, 8)
+    f.train()
+    f(low)
+    assert int(f.count) == 1
+    m_train = f.mask.clone()
+    assert m_train.sum() < len(m_train)  # a pure low tone keeps few bins
+    f.eval()
+    before = f.amplitude.clone()
+    f(torch.randn(4, 16, 8))
+    assert torch.equal(f.amplitude, before) and torch.equal(f.mask, m_train)
+    f.train()
+    f.freeze()
+    f(torch.randn(4, 16, 8))
+    assert torch.equal(f.amplitude, before)
+
+
+def test_hkffn_returns_two_fields_summing_to_v():
+    torch.manual_seed(0)
+    hk = HybridKoopmanFFN(32, 5, 16, 0.85, 0.99, 16, 24, 4, 1e-3, "gram", zero_init=False)
+    v_inv, v_var, aux = hk(torch.randn(3, 16, 32), want_recon=True)
+    assert v_inv.shape == v_var.shape == (3, 16, 5)
+    assert torch.isfinite(aux["recon"])
+    # K_inv starts orthogonal
+    K = hk.inv.K_inv.detach()
+    assert torch.allclose(K @ K.T, torch.eye(16), atol=1e-5)

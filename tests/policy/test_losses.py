@@ -1,0 +1,149 @@
+"""Fused co-training (Sec. 3.3, Alg. E.1, appendix B) against hand-computed values."""
+
+import math
+
+import pytest
+import torch
+
+from koopmanflow.policy.config import get_preset
+from koopmanflow.policy.ema import EMA, ema_decay
+from koopmanflow.policy.losses import (ct_target, fused_loss, interpolate, reg_loss, sample_ct_times, sample_fm_t,
+                                       split_batch)
+from koopmanflow.policy.model import KoopmanFlowNet
+
+SPEC = {"agent_pos": {"shape": [5], "dtype": "float32"}}
+
+
+def test_ct_target_hand_value():
+    x_t, x_t2, v = torch.tensor([[1.0]]), torch.tensor([[2.0]]), torch.tensor([[3.0]])
+    got = ct_target(x_t, torch.tensor([0.2]), x_t2, torch.tensor([0.5]), v)
+    assert got.item() == pytest.approx((2 + 0.5 * 3 - 1) / 0.8)
+    # t' = 1: the target is the straight FM velocity X_1 - X_0
+    x0, x1 = torch.tensor([[0.5]]), torch.tensor([[2.5]])
+    t = torch.tensor([0.3])
+    got = ct_target(interpolate(x0, x1, t), t, x1, torch.tensor([1.0]), torch.tensor([[123.0]]))
+    assert got.item() == pytest.approx(2.0)
+
+
+def test_interpolate_is_ot_path():
+    x0, x1 = torch.zeros(2, 1, 1), torch.ones(2, 1, 1) * 4
+    assert interpolate(x0, x1, torch.tensor([0.25, 1.0])).flatten().tolist() == [1.0, 4.0]
+
+
+def test_batch_split_and_time_sampling():
+    assert split_batch(10, 0.2) == 2 and split_batch(64, 0.2) == 13 and split_batch(8, 0.0) == 0
+    t, dt, t2 = sample_ct_times(1000, torch.Generator().manual_seed(0))
+    assert set((t * 10).round().int().tolist()) <= set(range(10))
+    assert t.max() <= 0.9 + 1e-6 and (dt >= 0).all() and (dt <= 1).all()
+    assert torch.allclose(t2, torch.clamp(t + dt, max=1.0)) and (1 - t >= 0.1 - 1e-6).all()
+    b = sample_fm_t(20000, "beta", torch.Generator().manual_seed(0))
+    assert b.max() < 0.999 and abs(float(b.mean()) - 0.999 * 1 / 2.5) < 0.01  # Beta(1, 1.5) mean 0.4
+
+
+def test_ema_schedule_and_update():
+    assert ema_decay(0) == 0.0
+    assert ema_decay(1) == pytest.approx(1 - 2 ** -0.75)
+    assert ema_decay(10**9) == 0.9999
+    lin = torch.nn.Linear(1, 1, bias=False)
+    lin.weight.data.fill_(1.0)
+    ema = EMA(lin)
+    lin.weight.data.fill_(3.0)
+    ema.update(lin)  # decay 0: copy
+    assert ema.model.weight.item() == 3.0
+    lin.weight.data.fill_(5.0)
+    d = ema.update(lin)
+    assert ema.model.weight.item() == pytest.approx(d * 3.0 + (1 - d) * 5.0)
+
+
+def test_reg_loss_hand_values():
+    v = torch.tensor([[[1.0], [3.0]], [[-1.0], [1.0]]])  # (B=2, T=2, A=1)
+    nxt = torch.tensor([[[0.0], [0.0]], [[0.0], [4.0]]])
+    r = reg_loss(v, nxt, lambda_temporal=0.1, lambda_spatial=0.01)
+    assert r["temp_diff"].item() == pytest.approx(0.1 * (1 + 3 + 1 + 3) / 4)
+    # d_tau v = [2, 2], d_tau nxt = [0, 4] -> |2| + |-2|
+    assert r["change_rate"].item() == pytest.approx(0.1 * (2 + 2) / 2)
+    # batch mean [[0], [2]] -> |1| |1| |-1| |-1|
+    assert r["spatial"].item() == pytest.approx(0.01 * 1.0)
+
+
+def _manual(model, teacher, obs, x1, cfg, seed):
+    """The fused loss spelled out term by term from the same random draws."""
+    g = torch.Generator().manual_seed(seed)
+    B = x1.shape[0]
+    n = int(round(B * cfg.r_ct))
+    x0 = torch.randn(x1.shape, generator=g)
+    t_fm = torch.rand(B - n, generator=g)
+    t_ct = torch.randint(0, 10, (n,), generator=g).float() / 10
+    dt = torch.rand(n, generator=g)
+    t2 = torch.clamp(t_ct + dt, max=1.0)
+
+    def path(t, a, b):
+        return t[:, None, None] * b + (1 - t[:, None, None]) * a
+
+    sq = lambda a, b: ((a - b) ** 2).sum() / a.numel()  # noqa: E731
+    ab = lambda a, b: (a - b).abs().sum() / a.numel()  # noqa: E731
+    fm = model(obs_slice(obs, n, B), path(t_fm, x0[n:], x1[n:]), t_fm, torch.zeros(B - n))
+    xt = path(t_ct, x0[:n], x1[:n])
+    xt2 = path(t2, x0[:n], x1[:n])
+    st = model(obs_slice(obs, 0, n), xt, t_ct, dt)
+    with torch.no_grad():
+        te2 = teacher(obs_slice(obs, 0, n), xt2, t2, dt)
+        te1 = teacher(obs_slice(obs, 0, n), xt, t_ct, dt)
+    target = (xt2 + (1 - t2)[:, None, None] * te2.v - xt) / (1 - t_ct)[:, None, None]
+    mu = st.v_inv.mean(0, keepdim=True)
+    return {
+        "fm": sq(fm.v, (x1 - x0)[n:]).item(),
+        "ct": sq(st.v, target).item(),
+        "ct_inv": cfg.lambda_dec * sq(st.v_inv, te1.v_inv).item(),
+        "inv_cross": cfg.lambda_dec * sq(st.v_inv, te2.v_inv).item(),
+        "var_flow": cfg.lambda_dec * sq(st.v_var, te1.v_var).item(),
+        "temp_diff": cfg.lambda_temporal * ab(st.v_inv, te2.v_inv).item(),
+        "change_rate": cfg.lambda_temporal * ab(st.v_inv.diff(dim=1), te2.v_inv.diff(dim=1)).item(),
+        "spatial": cfg.lambda_spatial * ab(st.v_inv, mu.expand_as(st.v_inv)).item(),
+    }
+
+
+def obs_slice(obs, a, b):
+    return {k: v[a:b] for k, v in obs.items()}
+
+
+def test_each_loss_term_matches_the_formulas():
+    torch.manual_seed(0)
+    p = get_preset("tiny")
+    model = KoopmanFlowNet(p.model, SPEC, 3)
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(0.05 * torch.randn_like(prm))
+    model.eval()  # same filter mask in both evaluations (train mode would update the spectrum)
+    teacher = EMA(model).model
+    with torch.no_grad():
+        for prm in teacher.parameters():
+            prm.add_(0.05 * torch.randn_like(prm))  # a teacher that differs from the student
+    B = 10
+    obs = {"agent_pos": torch.randn(B, 2, 5)}
+    x1 = torch.randn(B, 4, 3)
+    total, parts = fused_loss(model, teacher, obs, x1, p.train, torch.Generator().manual_seed(7))
+    want = _manual(model, teacher, obs, x1, p.train, 7)
+    assert set(parts) == set(want)
+    for k in want:
+        assert parts[k] == pytest.approx(want[k], rel=1e-4, abs=1e-7), k
+        assert math.isfinite(parts[k])
+    assert total.item() == pytest.approx(sum(want.values()), rel=1e-4)
+    assert parts["var_flow"] > 0 and parts["ct_inv"] > 0
+
+
+def test_switches_drop_terms():
+    p = get_preset("tiny")
+    model = KoopmanFlowNet(p.model, SPEC, 3)
+    teacher = EMA(model).model
+    obs, x1 = {"agent_pos": torch.randn(10, 2, 5)}, torch.randn(10, 4, 3)
+    for flag, gone in (("use_ct", {"ct"}), ("use_decoupled", {"ct_inv", "inv_cross", "var_flow"}),
+                       ("use_reg", {"temp_diff", "change_rate", "spatial"})):
+        cfg = get_preset("tiny").train
+        setattr(cfg, flag, False)
+        _, parts = fused_loss(model, teacher, obs, x1, cfg)
+        assert not (gone & set(parts)) and "fm" in parts
+    pf = get_preset("tiny:fm")
+    fm = KoopmanFlowNet(pf.model, SPEC, 3)
+    _, parts = fused_loss(fm, EMA(fm).model, obs, x1, pf.train)
+    assert set(parts) == {"fm"}

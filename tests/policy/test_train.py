@@ -1,0 +1,98 @@
+"""kf-train end to end: learning on synthetic data, resuming, torchrun data parallel."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from koopmanflow.policy.checkpoint import load_checkpoint
+from koopmanflow.policy.dataset import SequenceSampler, load_replay_buffer, split_episodes
+from koopmanflow.policy.runtime import PolicyRuntime
+from koopmanflow.policy.synthetic import make_synthetic_zarr
+from koopmanflow.policy.train import main, train
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_synthetic_zarr(tmp_path_factory.mktemp("syn") / "syn.zarr", n_episodes=40, length=60, seed=0)
+
+
+def test_tiny_learns_smooth_motion_and_events(data, tmp_path):
+    """Loss falls, and 1-step samples on held-out episodes beat a fixed error bound and the mean chunk."""
+    h = train(data, "tiny", tmp_path / "run", steps=400, progress=False, obs_keys=["agent_pos"],
+              overrides=["train.ckpt_every=1000"])
+    losses = [r["loss"] for r in h["train"]]
+    assert np.mean(losses[-3:]) < 0.4 * np.mean(losses[:2])
+    rt = PolicyRuntime.load(tmp_path / "run")
+    buf = load_replay_buffer(data, ["agent_pos"])
+    _, val = split_episodes(buf.n_episodes, 0.05, 0)
+    s = SequenceSampler(buf, val, 2, 4)
+    b = s.get(np.arange(len(s)))
+    pred = rt.predict({"agent_pos": b["agent_pos"]}, nfe=1, seeds=list(range(len(s))))["actions"]
+    lo, hi = np.array(rt.normalizer.stats["action"]["min"]), np.array(rt.normalizer.stats["action"]["max"])
+    scale = 2 / (hi - lo)
+    mse = float((((pred - b["action"]) * scale) ** 2).mean())
+    mean_chunk = float((((b["action"].mean(0, keepdims=True) - b["action"]) * scale) ** 2).mean())
+    print(f"held-out 1-step MSE {mse:.4f} (normalised), mean-chunk baseline {mean_chunk:.4f}")
+    assert mse < 0.12 and mse < 0.6 * mean_chunk
+    # the chunk is finite and the energies of both branches are reported
+    out = rt.predict({"agent_pos": b["agent_pos"][:4]}, seeds=[0, 1, 2, 3])
+    assert np.isfinite(out["energy_inv"]).all() and np.isfinite(out["energy_var"]).all()
+    assert json.loads((tmp_path / "run" / "losses.json").read_text())["val"]
+
+
+def test_resume_equals_uninterrupted(data, tmp_path):
+    kw = dict(progress=False, overrides=["train.ckpt_every=6", "train.log_every=2", "train.batch_size=16"])
+    train(data, "tiny", tmp_path / "a", steps=12, **kw)
+    train(data, "tiny", tmp_path / "b", steps=6, **kw)
+    shutil.rmtree(tmp_path / "b" / "ckpt")  # as if cut off after its state was saved
+    train(data, "tiny", tmp_path / "b", steps=12, **kw)
+    ma, _ = load_checkpoint(tmp_path / "a")
+    mb, cb = load_checkpoint(tmp_path / "b")
+    assert cb["training"]["steps"] == 12
+    for (k, pa), (_, pb) in zip(ma.state_dict().items(), mb.state_dict().items()):
+        assert torch.allclose(pa, pb, atol=1e-6), k
+    ha = json.loads((tmp_path / "a" / "losses.json").read_text())
+    hb = json.loads((tmp_path / "b" / "losses.json").read_text())
+    assert [r["step"] for r in hb["train"]] == [r["step"] for r in ha["train"]]
+
+
+def test_resume_refuses_another_model(data, tmp_path):
+    train(data, "tiny", tmp_path / "r", steps=2, progress=False)
+    assert main(["--data", str(data), "--config", "tiny", "--out", str(tmp_path / "r"), "--steps", "4",
+                 "--set", "model.d_model=32", "--no-progress"]) == 2
+
+
+def test_cli_errors_are_clear(data, tmp_path, capsys):
+    assert main(["--data", str(tmp_path / "none.zarr"), "--config", "tiny", "--out", str(tmp_path / "x")]) == 2
+    assert "no dataset" in capsys.readouterr().err
+    assert main(["--data", str(data), "--config", "huge", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown config" in capsys.readouterr().err
+    assert main(["--data", str(data), "--config", "tiny", "--out", str(tmp_path / "x"), "--set", "model.nope=1"]) == 2
+
+
+@pytest.mark.parametrize("method", ["fm", "cfm", "mlp_readout"])
+def test_baselines_train(data, tmp_path, method):
+    h = train(data, f"tiny:{method}", tmp_path / method, steps=4, progress=False,
+              overrides=["train.batch_size=16", "train.log_every=2"])
+    cfg = json.loads((tmp_path / method / "ckpt" / "config.json").read_text())
+    assert cfg["model"]["method"] == method
+    assert cfg["default_nfe"] == (10 if method == "fm" else 1)
+    assert set(h["train"][-1]) >= {"fm"} and (("ct" in h["train"][-1]) == (method != "fm"))
+
+
+def test_torchrun_two_cpu_processes(data, tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "koopmanflow.policy.train", "--data", str(data), "--config", "tiny", "--out", str(tmp_path / "ddp"),
+           "--steps", "6", "--batch-size", "16", "--no-progress", "--set", "train.log_every=2"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    h = json.loads((tmp_path / "ddp" / "losses.json").read_text())
+    assert h["run"]["world_size"] == 2 and h["train"][-1]["step"] == 6
+    load_checkpoint(tmp_path / "ddp")
