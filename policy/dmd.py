@@ -72,6 +72,19 @@ def window_starts(T: int, tau_w: int) -> torch.Tensor:
     return (tau - w // 2).clamp(0, T - w)
 
 
+def _pinv_rows(X: torch.Tensor, lam: float, solver: str) -> torch.Tensor:
+    """A = (X^T X + lam I)^-1 X^T (..., m, d) in float64, so that K_loc = Y A."""
+    Xd = X.double()
+    if solver == "gram":
+        m = Xd.shape[-1]
+        G = Xd.transpose(-1, -2) @ Xd + lam * torch.eye(m, dtype=Xd.dtype, device=Xd.device)
+        return torch.linalg.solve(G, Xd.transpose(-1, -2))
+    if solver == "svd":
+        U, s, Vh = torch.linalg.svd(Xd, full_matrices=False)
+        return Vh.transpose(-1, -2) @ ((s / (s * s + lam)).unsqueeze(-1) * U.transpose(-1, -2))
+    raise ValueError(f"solver must be 'gram' or 'svd', got {solver!r}")
+
+
 def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = "gram") -> torch.Tensor:
     """Advance every step's latent by its local Koopman operator: out[:, tau] = K_loc(W(tau)) Z_tau.
 
@@ -81,13 +94,18 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
       so every step lies inside the window whose dynamics advance it;
     - each advanced state K_loc Z_tau is written back at tau (no averaging of overlaps: one window per step);
     - T < tau_w: one window of all T steps (m = T - 1).
+    K_loc = Y A with A = (X^T X + lambda I)^-1 X^T is applied as Y (A Z_tau): one m x m solve per window,
+    nothing d x d.
     """
     Bsz, T, d = Z.shape
     w = min(tau_w, T)
-    # windows: (B, n_win, w, d) -> columns-as-states (B, n_win, d, w)
-    win = Z.unfold(1, w, 1)  # (B, n_win, d, w)
+    win = Z.unfold(1, w, 1)  # (B, n_win, d, w): columns are states
     X, Y = win[..., :-1], win[..., 1:]
-    starts = window_starts(T, w).to(Z.device)  # (T,)
-    Xs, Ys = X[:, starts], Y[:, starts]  # (B, T, d, m)
-    out = apply_k_loc(Xs, Ys, Z.unsqueeze(-1), lam, solver)  # (B, T, d, 1)
-    return out.squeeze(-1)
+    A = _pinv_rows(X, lam, solver)  # (B, n_win, m, d)
+    Zd = Z.double()
+    if win.shape[1] == 1:  # T <= tau_w: every step uses the one window
+        out = Y[:, 0].double() @ (A[:, 0] @ Zd.transpose(1, 2))  # (B, d, T)
+        return out.transpose(1, 2).to(Z.dtype)
+    starts = window_starts(T, w).to(Z.device)
+    c = A[:, starts] @ Zd.unsqueeze(-1)  # (B, T, m, 1)
+    return (Y[:, starts].double() @ c).squeeze(-1).to(Z.dtype)

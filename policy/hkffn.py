@@ -67,7 +67,8 @@ class FourierFilter(nn.Module):
     Because a change of mask changes the split abruptly (we saw the loss jump when it did), training
     freezes the mask after a warm-up (``TrainConfig.mask_warmup_steps``, ours): ``freeze()``.
 
-    X_inv = IRFFT(mask * RFFT(h_in)), X_var = h_in - X_inv, so X_inv + X_var == h_in exactly.
+    X_inv = IRFFT(mask * RFFT(h_in)) (applied as the equivalent T x T projector), X_var = h_in - X_inv,
+    so X_inv + X_var == h_in exactly.
     """
 
     def __init__(self, T: int, alpha: float = 0.85, momentum: float = 0.99):
@@ -78,6 +79,7 @@ class FourierFilter(nn.Module):
         self.register_buffer("count", torch.zeros((), dtype=torch.long))
         self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T))
         self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
+        self._P: tuple | None = None
 
     def freeze(self) -> None:
         self.frozen.fill_(True)
@@ -91,11 +93,21 @@ class FourierFilter(nn.Module):
         self.count.add_(1)
         self.mask.copy_(energy_mask(self.amplitude, self.alpha, self.T).to(self.mask.device))
 
+    def projector(self, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+        """P (T x T) with X_inv = P h along tau: P = IRFFT(mask * RFFT(I)). The filter is linear, so one
+        small matmul replaces rfft -> mask -> irfft on the hot path. Cached per mask."""
+        key = (tuple(bool(b) for b in self.mask.tolist()), dtype, str(device or self.mask.device))
+        if self._P is None or self._P[0] != key:
+            eye = torch.eye(self.T, dtype=torch.float64)
+            spec = torch.fft.rfft(eye, dim=0) * self.mask.cpu().view(-1, 1)
+            P = torch.fft.irfft(spec, n=self.T, dim=0)
+            self._P = (key, P.to(dtype=dtype, device=device or self.mask.device))
+        return self._P[1]
+
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        spec = torch.fft.rfft(h if h.dtype == torch.float64 else h.float(), dim=1)  # (B, T//2+1, D)
         if self.training and not bool(self.frozen):
-            self.update(spec)
-        x_inv = torch.fft.irfft(spec * self.mask.view(1, -1, 1), n=self.T, dim=1).to(h.dtype)
+            self.update(torch.fft.rfft(h.detach().float(), dim=1))  # (B, T//2+1, D)
+        x_inv = self.projector(h.dtype, h.device) @ h
         return x_inv, h - x_inv
 
 

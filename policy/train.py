@@ -189,7 +189,8 @@ def train(data: str | Path, config: str, out: str | Path, steps: int | None = No
     bar = None
     if progress and is_main:
         from tqdm import tqdm
-        bar = tqdm(it, initial=start, total=tc.steps, desc=f"kf-train {config}", file=sys.stderr, dynamic_ncols=True)
+        bar = tqdm(it, initial=start, total=tc.steps, desc=f"kf-train {config}", file=sys.stderr, dynamic_ncols=True,
+                   mininterval=0.5 if sys.stderr.isatty() else 10.0)
         it = bar
     t0, acc, n_acc = time.time(), {}, 0
     mask_warmup = tc.mask_warmup_steps if tc.mask_warmup_steps >= 0 else max(1, tc.steps // 10)
