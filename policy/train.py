@@ -6,7 +6,8 @@
 Seeded and resumable: the run directory keeps ``train_state/`` (online + EMA weights, optimizer,
 step); the same command continues where a cut-off run stopped. Every random draw of step k comes
 from (seed, k, rank), so a resumed run is the run that was not cut. Outputs: ``ckpt/`` (the EMA
-weights as a checkpoint, what kf-serve loads), ``losses.json`` (train loss parts and validation).
+weights as a checkpoint, what kf-serve loads), ``losses.json`` (train loss parts and validation)
+and ``losses.png`` (the same as curves, when matplotlib is installed).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from .ema import EMA
 from .losses import fused_loss
 from .model import KoopmanFlowNet
 from .normalizer import Normalizer
+from .plots import plot_losses
 from .sampling import sample
 
 
@@ -184,6 +186,7 @@ def train(data: str | Path, config: str, out: str | Path, steps: int | None = No
         save_train_state(out, model, ema.model, opt, {"step": step, "ema_step": ema.step, "run": run_cfg,
                                                       "normalizer": norm.to_dict()})
         _write_json(out / "losses.json", history)
+        plot_losses(history, out / "losses.png")
 
     it = range(start, tc.steps)
     bar = None

@@ -1,0 +1,309 @@
+"""Benchmark of the serving path: what our protocol and server add on top of raw Zenoh, and batching.
+
+Two processes on loopback, one Zenoh session each, the same transport settings for every path:
+- the server process serves the `small` model (random weights) twice, batching on (max-batch 16)
+  and off (max-batch 1), plus a bare queryable that answers with the bytes of a real reply;
+- this process measures, interleaved in rounds so both see the same machine noise:
+  raw:      querier round trip of the real request bytes to the bare queryable (the floor);
+  act:      PolicyClient.act round trip; overhead = round trip - the server-reported inference time;
+  zero:     the same through a policy with an instant infer (our code's cost without the model's idle gap);
+  gap:      the bare queryable after sleeping the model's median time, minus that sleep (the floor for a
+            request with a model-long gap: threads that slept get woken on a shared CPU);
+  batching: 16 threads (one PolicyClient / querier each) for a fixed time, batching on vs off.
+
+    python bench/serving.py [--n 2000] [--low-latency] [--out results/bench_serving.json]
+
+Writes results/bench_serving.json (overhead_p50_ms, overhead_p99_ms, raw_zenoh_p50_ms,
+batching_speedup_16, and the details).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+S, P, A = 33, 512, 26  # state dim, points, action dim (the scale of the issue's measurements)
+RAW_KEY = "bench/raw"
+GAP_KEY = "bench/raw_gap"
+TARGETS = {"overhead_p50_ms": 0.35, "overhead_p50_over_raw": 1.3, "overhead_p99_ms": 1.0, "batching_speedup_16": 3.0}
+
+
+def obs_spec() -> dict:
+    return {"agent_pos": {"shape": [S], "dtype": "float32"}, "point_cloud": {"shape": [P, 3], "dtype": "float32"}}
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def settings(args, server: bool, ep: str):
+    from koopmanflow.protocol import TransportSettings
+    if server:
+        return TransportSettings(listen=[ep], low_latency=args.low_latency)
+    return TransportSettings(connect=[ep], listen=[], low_latency=args.low_latency)
+
+
+# ---------------------------------------------------------------------------------------- server side
+class ZeroPolicy:
+    """The small model's metadata with an instant `infer` (zeros): the whole serving path minus the
+    model, to separate what our code costs from the OS waking threads after a model-long idle gap."""
+
+    def __init__(self, metadata):
+        self.metadata = metadata
+
+    def infer(self, obs, *, nfe=None, seeds=None):
+        B, T, A_ = len(next(iter(obs.values()))), self.metadata.horizon, self.metadata.action_dim
+        return {"actions": np.zeros((B, T, A_), np.float32), "energy_inv": np.zeros((B, T), np.float32),
+                "energy_var": np.zeros((B, T), np.float32)}
+
+    def reset(self):
+        pass
+
+
+def run_server(args) -> None:
+    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol import ActReply, encode
+    from koopmanflow.server.local_policy import LocalPolicy
+    from koopmanflow.server.policy_server import PolicyServer, ServerConfig
+
+    policy = LocalPolicy.load(args.ckpt, threads=args.threads or None)
+    policy.warmup()
+    md = policy.metadata
+    session = open_session(settings(args, True, args.listen))
+    reply = encode(ActReply(id=1, actions=np.zeros((md.horizon, md.action_dim), np.float32),
+                            energy_inv=np.zeros(md.horizon, np.float32), energy_var=np.zeros(md.horizon, np.float32),
+                            queue_ms=0.01, infer_ms=1.0, total_ms=1.1, replica="abcdef01", batch=1, nfe=1))
+
+    def echo(q):
+        with q:
+            q.reply(RAW_KEY, reply)
+
+    raw = session.declare_queryable(RAW_KEY, echo)
+    # the same bare queryable after a model-long pause (sleeping the model's median time): what any
+    # request with an inference gap pays on this machine for threads waking up, our code or not
+    obs = {k: np.zeros((1, md.n_obs_steps, *s.shape), np.float32) for k, s in md.obs_spec.items()}
+    times = []
+    for _ in range(20):
+        t = time.perf_counter()
+        policy.infer(obs, seeds=[0])
+        times.append(time.perf_counter() - t)
+    gap = float(np.median(times))
+
+    def echo_gap(q):
+        t = time.perf_counter()
+        time.sleep(gap)
+        waited = f"{(time.perf_counter() - t) * 1e3:.6f}".encode()
+        with q:
+            q.reply(GAP_KEY, reply, attachment=waited)
+
+    raw_gap = session.declare_queryable(GAP_KEY, echo_gap)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    on = PolicyServer(policy, session, ServerConfig(name="bench-b16", max_batch=16)).start()
+    off = PolicyServer(policy, session, ServerConfig(name="bench-b1", max_batch=1)).start()
+    zero = PolicyServer(ZeroPolicy(md), session, ServerConfig(name="bench-zero", max_batch=16)).start()
+    print(f"READY {md.num_params} {md.horizon} {len(reply)}", flush=True)
+    stop.wait()
+    on.stop()
+    off.stop()
+    zero.stop()
+    raw.undeclare()
+    raw_gap.undeclare()
+    session.close()
+
+
+# ---------------------------------------------------------------------------------------- client side
+def pct(xs, q) -> float:
+    return float(np.percentile(np.asarray(xs, np.float64), q))
+
+
+def measure_codec(obs, md) -> dict:
+    from koopmanflow.protocol import ActReply, ActRequest, decode_reply, decode_request, encode
+    req = ActRequest(id=1, obs=obs, episode="e", step=0)
+    rep = ActReply(id=1, actions=np.zeros((md.horizon, md.action_dim), np.float32),
+                   energy_inv=np.zeros(md.horizon, np.float32), energy_var=np.zeros(md.horizon, np.float32))
+    rb, pb = encode(req), encode(rep)
+    out = {}
+    for name, fn in (("encode_request_us", lambda: encode(req)), ("decode_request_us", lambda: decode_request(rb)),
+                     ("encode_reply_us", lambda: encode(rep)), ("decode_reply_us", lambda: decode_reply(pb))):
+        best = float("inf")
+        for _ in range(5):  # best of 5 batches: a microbenchmark on a shared machine
+            t = time.perf_counter()
+            for _ in range(1000):
+                fn()
+            best = min(best, (time.perf_counter() - t) / 1000 * 1e6)
+        out[name] = best
+    out["request_bytes"], out["reply_bytes"] = len(rb), len(pb)
+    return out
+
+
+def throughput(session, key: str, obs, seconds: float, threads: int = 16) -> tuple[float, list[int]]:
+    from koopmanflow.client import PolicyClient
+    from koopmanflow.protocol import parse_policy_key
+
+    keys, _ = parse_policy_key(key)
+    metas = PolicyClient._handshake(session, keys, "kf")[1]
+    clients = [PolicyClient(session, keys, metas, timeout=10.0, owns_session=False) for _ in range(threads)]
+    for c in clients:
+        c.act(obs)  # warm each querier
+    counts, batches = [0] * threads, []
+    start = threading.Barrier(threads + 1)
+    stop_at = [0.0]
+
+    def run(i):
+        start.wait()
+        while time.perf_counter() < stop_at[0]:
+            ch = clients[i].act(obs)
+            counts[i] += 1
+            batches.append(ch.batch)
+
+    ts = [threading.Thread(target=run, args=(i,)) for i in range(threads)]
+    [t.start() for t in ts]
+    stop_at[0] = time.perf_counter() + seconds
+    t0 = time.perf_counter()
+    start.wait()
+    [t.join() for t in ts]
+    elapsed = time.perf_counter() - t0
+    for c in clients:
+        c.close()
+    return sum(counts) / elapsed, batches
+
+
+def run_client(args) -> dict:
+    from koopmanflow.client import PolicyClient
+    from koopmanflow.client.session import open_session
+    from koopmanflow.policy.runtime import make_random_checkpoint
+    from koopmanflow.protocol import ActRequest, encode
+
+    load_before = os.getloadavg()[0]  # other jobs on the machine inflate every latency here: recorded
+    tmp = Path(tempfile.mkdtemp(prefix="kf-bench-"))
+    ckpt = make_random_checkpoint(tmp / "small", obs_spec=obs_spec(), action_dim=A, config=args.config,
+                                  name="bench", seed=0)
+    ep = free_endpoint()
+    cmd = [sys.executable, __file__, "--role", "server", "--ckpt", str(ckpt), "--listen", ep,
+           "--threads", str(args.threads)] + (["--low-latency"] if args.low_latency else [])
+    server = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        line = server.stdout.readline()
+        if not line.startswith("READY"):
+            raise RuntimeError(f"bench server did not start: {line!r}")
+        num_params, horizon, reply_bytes = map(int, line.split()[1:])
+        session = open_session(settings(args, False, ep))
+        client = PolicyClient.connect("kf/bench-b16", session=session, timeout=10.0)
+        md = client.metadata
+        rng = np.random.default_rng(0)
+        obs = {"agent_pos": rng.standard_normal((md.n_obs_steps, S)).astype(np.float32),
+               "point_cloud": rng.standard_normal((md.n_obs_steps, P, 3)).astype(np.float32)}
+        raw_payload = encode(ActRequest(id=123456, obs=obs, episode="e", step=0))
+        raw_q = session.declare_querier(RAW_KEY, timeout=10.0)
+        gap_q = session.declare_querier(GAP_KEY, timeout=10.0)
+        gap_floor = []
+        zclient = PolicyClient.connect("kf/bench-zero", session=session, timeout=10.0)
+        raw, rtt, infer, overhead, zero = [], [], [], [], []
+        for _ in range(200):  # warm-up of every path
+            for r in raw_q.get(payload=raw_payload):
+                r.ok.payload.to_bytes()
+            client.act(obs)
+            zclient.act(obs)
+        rounds = 10
+        per = max(1, args.n // rounds)
+        for _ in range(rounds):
+            for _ in range(per):
+                t = time.perf_counter()
+                for r in raw_q.get(payload=raw_payload):
+                    r.ok.payload.to_bytes()
+                raw.append((time.perf_counter() - t) * 1e3)
+            for i in range(per):
+                ch = client.act(obs, step=i)
+                rtt.append(ch.rtt_ms)
+                infer.append(ch.infer_ms)
+                overhead.append(ch.rtt_ms - ch.infer_ms)
+            for i in range(per):
+                ch = zclient.act(obs, step=i)
+                zero.append(ch.rtt_ms - ch.infer_ms)
+            for _ in range(max(1, per // 4)):  # a quarter as many: each one sleeps a model time
+                t = time.perf_counter()
+                for r in gap_q.get(payload=raw_payload):
+                    r.ok.payload.to_bytes()
+                    waited = float(r.ok.attachment.to_bytes())
+                gap_floor.append((time.perf_counter() - t) * 1e3 - waited)
+        client.close()
+        zclient.close()
+        thr_on, b_on = throughput(session, "kf/bench-b16", obs, args.seconds)
+        thr_off, b_off = throughput(session, "kf/bench-b1", obs, args.seconds)
+        session.close()
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(20)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    codec = measure_codec(obs, md)
+    res = {
+        "overhead_p50_ms": pct(overhead, 50), "overhead_p90_ms": pct(overhead, 90), "overhead_p99_ms": pct(overhead, 99),
+        "raw_zenoh_p50_ms": pct(raw, 50), "raw_zenoh_p90_ms": pct(raw, 90), "raw_zenoh_p99_ms": pct(raw, 99),
+        "raw_zenoh_after_gap_p50_ms": pct(gap_floor, 50), "raw_zenoh_after_gap_p99_ms": pct(gap_floor, 99),
+        "overhead_zero_model_p50_ms": pct(zero, 50), "overhead_zero_model_p99_ms": pct(zero, 99),
+        "act_rtt_p50_ms": pct(rtt, 50), "act_rtt_p99_ms": pct(rtt, 99), "infer_p50_ms": pct(infer, 50),
+        "batching_speedup_16": thr_on / thr_off, "throughput_batching_on_rps": thr_on,
+        "throughput_batching_off_rps": thr_off, "mean_batch_on": float(np.mean(b_on)),
+        "mean_batch_off": float(np.mean(b_off)), "requests_per_path": len(raw), "codec": codec,
+        "setup": {"model_config": args.config, "num_params": num_params, "horizon": horizon, "action_dim": A,
+                  "obs": {"agent_pos": [md.n_obs_steps, S], "point_cloud": [md.n_obs_steps, P, 3]},
+                  "request_bytes": len(raw_payload), "reply_bytes": reply_bytes, "low_latency": args.low_latency,
+                  "transport": "tcp loopback, peer to peer, multicast off", "torch_threads": args.threads,
+                  "cpus": os.cpu_count(), "loadavg_1m_before": load_before, "loadavg_1m_after": os.getloadavg()[0], "python": platform.python_version(), "machine": platform.machine(),
+                  "batching_threads": 16, "batching_seconds": args.seconds},
+    }
+    res["overhead_p50_over_raw"] = res["overhead_p50_ms"] / res["raw_zenoh_p50_ms"]
+    res["overhead_p50_over_raw_after_gap"] = res["overhead_p50_ms"] / res["raw_zenoh_after_gap_p50_ms"]
+    res["overhead_zero_model_p50_over_raw"] = res["overhead_zero_model_p50_ms"] / res["raw_zenoh_p50_ms"]
+    res["targets"] = {k: {"target": v, "value": res[k],
+                          "met": res[k] >= v if k == "batching_speedup_16" else res[k] <= v}
+                      for k, v in TARGETS.items()}
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--role", choices=["client", "server"], default="client")
+    ap.add_argument("--n", type=int, default=2000, help="requests per path (raw and act)")
+    ap.add_argument("--seconds", type=float, default=4.0, help="duration of each throughput run")
+    ap.add_argument("--config", default="small", help="model preset")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads in the server (0: torch's default)")
+    ap.add_argument("--low-latency", action="store_true")
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_serving.json"))
+    ap.add_argument("--ckpt")
+    ap.add_argument("--listen")
+    args = ap.parse_args(argv)
+    if args.role == "server":
+        run_server(args)
+        return 0
+    res = run_client(args)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+    for k in ("raw_zenoh_p50_ms", "raw_zenoh_after_gap_p50_ms", "overhead_zero_model_p50_ms", "overhead_p50_ms",
+              "overhead_p99_ms", "overhead_p50_over_raw", "overhead_p50_over_raw_after_gap", "infer_p50_ms",
+              "batching_speedup_16"):
+        print(f"{k:34s} {res[k]:.3f}")
+    print("targets:", {k: v["met"] for k, v in res["targets"].items()})
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,162 @@
+"""`kf-client`: run episodes of an env against a served policy and print a summary.
+
+    kf-client --env dexart-bucket --episodes 10 [--connect tcp/HOST:7447] [--key kf/bucket] [--json out.json]
+
+A thin layer over :func:`run_client`, which tests call directly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from dataclasses import dataclass, field
+
+from koopmanflow.protocol import TransportSettings
+
+from .chunk import HandshakeError, PolicyError, PolicyTimeout
+from .obs_stack import SpecMismatch
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+@dataclass
+class ClientArgs:
+    """Everything kf-client takes (see ``kf-client --help``)."""
+
+    env: str
+    episodes: int = 1
+    connect: list[str] = field(default_factory=lambda: [DEFAULT_CONNECT])
+    mode: str = "peer"
+    key: str | None = None
+    prefix: str = "kf"
+    seed: int = 0
+    nfe: int | None = None
+    instances: str | None = None
+    json: str | None = None
+    video: str | None = None
+    timeout: float = 1.0
+    retries: int = 1
+    prefetch: int = 0
+    max_steps: int | None = None
+    connect_timeout: float = 10.0
+    zenoh_config: str | None = None
+    low_latency: bool = False
+    stop_on_success: bool = False
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.instances not in (None, "seen", "unseen"):
+            raise ValueError(f"--instances must be 'seen' or 'unseen', got {self.instances!r}")
+
+
+def make_env(env_id: str, instances: str | None = None, render: bool = False):
+    """Build an env from koopmanflow.envs (imported only here: the base install has no MuJoCo)."""
+    try:
+        from koopmanflow.envs import make_env as _make
+    except ImportError as e:
+        raise SystemExit(f"--env needs the simulated envs: pip install 'koopmanflow[envs]' ({e})") from None
+    kw = {}
+    if instances is not None:
+        kw["instances"] = instances
+    if render:
+        kw["render_mode"] = "rgb_array"
+    return _make(env_id, **kw)
+
+
+def _finite(x):
+    """NaN / inf -> None, recursively, so the JSON is standard."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return x
+
+
+def run_client(args: ClientArgs) -> dict:
+    """Connect, run the episodes, print and (with --json) write the summary; returns it as a dict."""
+    from .policy_client import PolicyClient
+    from .runner import run_episodes
+
+    settings = TransportSettings(mode=args.mode, connect=list(args.connect), listen=[],
+                                 config_file=args.zenoh_config, low_latency=args.low_latency)
+    env = make_env(args.env, args.instances, render=bool(args.video))
+    try:
+        with PolicyClient.connect(args.key, settings=settings, prefix=args.prefix, timeout=args.timeout,
+                                  retries=args.retries, connect_timeout=args.connect_timeout) as client:
+            md = client.metadata
+            print(f"kf-client: {args.env} -> {client.keys.base} ({md.name}, replicas {client.live_replicas()}, "
+                  f"T={md.horizon}, n_action_steps={md.n_action_steps}, n_obs_steps={md.n_obs_steps})", flush=True)
+            summary = run_episodes(env, client, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,
+                                   prefetch=args.prefetch, timeout=args.timeout, nfe=args.nfe,
+                                   stop_on_success=args.stop_on_success, video_dir=args.video, env_id=args.env,
+                                   progress=args.progress)
+            out = summary.to_dict()
+            out["client"] = dict(client.counters)
+    finally:
+        env.close()
+    out = _finite(out)
+    print(summary.to_text(), flush=True)
+    if args.json:
+        from pathlib import Path
+        p = Path(args.json)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="kf-client", description="Run episodes of an env against a served KoopmanFlow "
+                                 "policy (kf-serve) over Zenoh and print success rate, lengths and latencies.")
+    ap.add_argument("--env", required=True, help="env id from koopmanflow.envs, e.g. dexart-bucket, metaworld-reach")
+    ap.add_argument("--episodes", type=int, default=1)
+    ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                    help=f"Zenoh endpoint of a server (peer mode) or router (client mode); repeatable "
+                         f"(default {DEFAULT_CONNECT})")
+    ap.add_argument("--mode", choices=["peer", "client"], default="peer",
+                    help="peer: talk to kf-serve directly; client: through a Zenoh router (kf-router)")
+    ap.add_argument("--key", default=None, help="'<prefix>/<policy>' or '<prefix>/<policy>/act/<replica>' "
+                                                "(default: the one policy served under --prefix)")
+    ap.add_argument("--prefix", default="kf")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed+1, ...)")
+    ap.add_argument("--nfe", type=int, default=None, help="function evaluations per chunk (default: the server's)")
+    ap.add_argument("--instances", choices=["seen", "unseen"], default=None, help="DexArt object instances")
+    ap.add_argument("--json", default=None, metavar="PATH", help="write the summary as JSON")
+    ap.add_argument("--video", default=None, metavar="DIR", help="write one GIF per episode")
+    ap.add_argument("--timeout", type=float, default=1.0, help="seconds per request before retry / failover / hold")
+    ap.add_argument("--retries", type=int, default=1)
+    ap.add_argument("--prefetch", type=int, default=0, help="ask for the next chunk this many steps early")
+    ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument("--connect-timeout", type=float, default=10.0)
+    ap.add_argument("--zenoh-config", default=None, metavar="FILE")
+    ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
+    ap.add_argument("--stop-on-success", action="store_true",
+                    help="end an episode at the first step reporting success (default: run it out; success is judged at its last step)")
+    ap.add_argument("--no-progress", action="store_true")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    a = build_parser().parse_args(argv)
+    try:
+        args = ClientArgs(env=a.env, episodes=a.episodes, connect=a.connect or [DEFAULT_CONNECT], mode=a.mode,
+                          key=a.key, prefix=a.prefix, seed=a.seed, nfe=a.nfe, instances=a.instances, json=a.json,
+                          video=a.video, timeout=a.timeout, retries=a.retries, prefetch=a.prefetch,
+                          max_steps=a.max_steps, connect_timeout=a.connect_timeout, zenoh_config=a.zenoh_config,
+                          low_latency=a.low_latency, stop_on_success=a.stop_on_success, progress=not a.no_progress)
+        run_client(args)
+    except (ValueError, HandshakeError, SpecMismatch, PolicyError, PolicyTimeout, RuntimeError) as e:
+        print(f"kf-client: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""`InProcessSource`: a `Policy` driven directly, no network (kf-eval and tests use it).
+
+Same ChunkSource interface as PolicyClient, so the executor and runner are the same code whether
+the policy is local or served: offline and served numbers match by construction.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Mapping
+
+import numpy as np
+
+from koopmanflow.protocol import ActRequest, Policy, PolicyMetadata, ProtocolError
+from koopmanflow.protocol.validate import validate_obs
+
+from .chunk import Chunk, PolicyError
+
+
+class InProcessSource:
+    def __init__(self, policy: Policy):
+        self.policy = policy
+        self._meta = policy.metadata
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        return self._meta
+
+    def act(self, obs: Mapping[str, np.ndarray], *, episode=None, step: int = 0, nfe: int | None = None,
+            seed: int | None = None, recording: str | None = None) -> Chunk:
+        # the same checks the server makes, so a bad observation fails here as it would over the wire
+        try:
+            checked = validate_obs(ActRequest(id=0, obs=dict(obs)), self._meta)
+        except ProtocolError as e:
+            raise PolicyError.from_protocol(e) from None
+        t0 = time.perf_counter()
+        out = self.policy.infer({k: v[None] for k, v in checked.items()}, nfe=nfe or self._meta.default_nfe,
+                                seeds=[seed])
+        ms = (time.perf_counter() - t0) * 1e3
+        return Chunk(actions=np.asarray(out["actions"][0], np.float32), energy_inv=np.asarray(out["energy_inv"][0]),
+                     energy_var=np.asarray(out["energy_var"][0]), step=step, rtt_ms=ms, infer_ms=ms, total_ms=ms,
+                     replica="local")

@@ -1,0 +1,301 @@
+"""`PolicyClient`: finds a served policy on Zenoh, checks it, and asks its replicas for chunks.
+
+Connect = open a session, ask ``<prefix>/<policy>/meta`` (every replica answers with its Meta;
+versions and specs are checked), subscribe to the liveliness tokens ``.../alive/*``. ``act`` sends
+each request to ONE live replica through a reusable querier (so it runs once); on a timeout or an
+`overloaded` refusal it retries on another live replica. Other refusals (bad_shape, ...) are the
+caller's bug and raise at once.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+import time
+from typing import Mapping
+
+import numpy as np
+import zenoh
+
+from koopmanflow.protocol import (OVERLOADED, ActReply, ActRequest, ErrorReply, Meta, PolicyKeys, PolicyMetadata,
+                                  ProtocolError, TransportSettings, decode_meta, decode_reply, decode_stats, encode,
+                                  parse_policy_key)
+
+from .chunk import Chunk, HandshakeError, PolicyError, PolicyTimeout
+from .session import open_session
+
+log = logging.getLogger("koopmanflow.client")
+
+
+def _get_all(session: zenoh.Session, key: str, timeout: float) -> list[bytes]:
+    """All ok payloads of a get on key (no consolidation: one reply per replica)."""
+    out = []
+    for r in session.get(key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is not None:
+            out.append(r.ok.payload.to_bytes())
+    return out
+
+
+def discover_policies(session: zenoh.Session, prefix: str = "kf", timeout: float = 1.0) -> dict[str, list[Meta]]:
+    """{policy key chunk: [Meta of each replica]} of everything served under prefix."""
+    found: dict[str, list[Meta]] = {}
+    for r in session.get(f"{prefix}/*/meta", timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is None:
+            continue
+        name = str(r.ok.key_expr).split("/")[-2]
+        try:
+            found.setdefault(name, []).append(decode_meta(r.ok.payload.to_bytes()))
+        except ProtocolError as e:
+            log.warning("ignoring policy %s: %s", name, e)
+    return found
+
+
+class PolicyClient:
+    """A connection to one served policy (any number of replicas). Thread-safe ``act``."""
+
+    def __init__(self, session: zenoh.Session, keys: PolicyKeys, metas: dict[str, Meta], *,
+                 timeout: float = 1.0, retries: int = 1, pin_replica: str | None = None, owns_session: bool = True):
+        if timeout <= 0:
+            raise ValueError(f"timeout must be > 0 s, got {timeout}")
+        self.session, self.keys, self.timeout, self.retries = session, keys, float(timeout), int(retries)
+        self._owns = owns_session
+        self._metas = dict(metas)
+        self.meta: Meta = next(iter(metas.values()))
+        self.pin_replica = pin_replica
+        self._ids = itertools.count(1)
+        self._lock = threading.Condition()
+        self._live: set[str] = set()
+        self._queriers: dict[str, zenoh.Querier] = {}
+        self._current: str | None = pin_replica
+        self.counters = {"requests": 0, "retries": 0, "failovers": 0, "timeouts": 0}
+        self._alive_sub = session.liveliness().declare_subscriber(keys.alive_any, self._on_alive, history=True)
+        with self._lock:  # history=True delivers the present tokens; give them a moment
+            self._lock.wait_for(lambda: bool(self._live), timeout=min(1.0, self.timeout))
+
+    # ------------------------------------------------------------------ connect
+    @classmethod
+    def connect(cls, key: str | None = None, *, settings: TransportSettings | None = None,
+                session: zenoh.Session | None = None, prefix: str = "kf", timeout: float = 1.0, retries: int = 1,
+                connect_timeout: float = 10.0) -> "PolicyClient":
+        """Open (or reuse) a session and handshake with the policy at ``key``.
+
+        key: '<prefix>/<policy>', '<prefix>/<policy>/act/<replica>' (pins one replica) or None
+        (the single policy served under ``prefix``). Waits up to ``connect_timeout`` s for a server.
+        """
+        owns = session is None
+        if session is None:
+            session = open_session(settings or TransportSettings(connect=["tcp/127.0.0.1:7447"], listen=[]))
+        try:
+            keys, pin = (parse_policy_key(key) if key else (None, None))
+            deadline = time.monotonic() + connect_timeout
+            while True:
+                name, metas = cls._handshake(session, keys, prefix)
+                if metas:
+                    break
+                if time.monotonic() > deadline:
+                    where = keys.meta if keys else f"{prefix}/*/meta"
+                    raise HandshakeError(
+                        f"no policy server answered on {where} within {connect_timeout:.0f} s; start `kf-serve`, "
+                        "check --connect (the server's listen endpoint) and --key"
+                    )
+                time.sleep(0.1)
+            keys = keys or PolicyKeys(policy=name, prefix=prefix)
+            log.info("connected to %s, replicas %s", keys.base, sorted(metas))
+            return cls(session, keys, metas, timeout=timeout, retries=retries, pin_replica=pin, owns_session=owns)
+        except BaseException:
+            if owns:
+                session.close()
+            raise
+
+    @staticmethod
+    def _handshake(session: zenoh.Session, keys: PolicyKeys | None, prefix: str) -> tuple[str, dict[str, Meta]]:
+        """(policy key chunk, {replica: Meta}); empty when nobody answered yet."""
+        if keys is None:
+            found = discover_policies(session, prefix)
+            if not found:
+                return "", {}
+            if len(found) > 1:
+                raise HandshakeError(f"several policies are served under '{prefix}': {sorted(found)}; "
+                                     f"pick one with --key {prefix}/<policy>")
+            name, metas = next(iter(found.items()))
+            return name, {m.replica: m for m in metas}
+        out = {}
+        for buf in _get_all(session, keys.meta, 1.0):
+            try:
+                m = decode_meta(buf)
+            except ProtocolError as e:
+                raise HandshakeError(f"the server on {keys.meta} is not compatible: {e.message}") from None
+            out[m.replica] = m
+        if out:
+            specs = {m.replica: (m.policy.obs_spec, m.policy.action_dim, m.policy.horizon) for m in out.values()}
+            first = next(iter(specs.values()))
+            odd = [r for r, s in specs.items() if s != first]
+            if odd:
+                raise HandshakeError(f"replicas of {keys.base} serve different specs ({odd} differ from the "
+                                     "first); run the same checkpoint on every replica or give them different --name")
+        return keys.policy, out
+
+    # ------------------------------------------------------------------ replicas
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        rid = self.keys.replica_of(str(sample.key_expr))
+        if rid is None:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(rid)
+            else:
+                self._live.discard(rid)
+            self._lock.notify_all()
+
+    def live_replicas(self) -> list[str]:
+        with self._lock:
+            return sorted(self._live)
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        return self.meta.policy
+
+    def _pick(self, avoid: set[str], wait: float) -> str | None:
+        """A live replica: the pinned one, else the current one, else any other; waits up to `wait` s."""
+        with self._lock:
+            def ready():
+                if self.pin_replica:
+                    return self.pin_replica in self._live
+                return bool(self._live)
+            if not self._lock.wait_for(ready, timeout=wait):
+                return None
+            if self.pin_replica:
+                return self.pin_replica
+            fresh = sorted(self._live - avoid)
+            if self._current in self._live and self._current not in avoid:
+                return self._current
+            choice = fresh[0] if fresh else sorted(self._live)[0]
+            return choice
+
+    def _querier(self, replica: str) -> zenoh.Querier:
+        q = self._queriers.get(replica)
+        if q is None:
+            with self._lock:
+                q = self._queriers.get(replica)
+                if q is None:
+                    q = self.session.declare_querier(self.keys.act(replica), timeout=self.timeout)
+                    self._queriers[replica] = q
+        return q
+
+    def _check_new_replica(self, replica: str) -> None:
+        """A replica that came up after connect (a restarted server) must serve the same spec."""
+        if replica in self._metas:
+            return
+        for buf in _get_all(self.session, self.keys.meta, self.timeout):
+            try:
+                m = decode_meta(buf)
+            except ProtocolError:
+                continue
+            self._metas[m.replica] = m
+        m = self._metas.get(replica)
+        p = self.meta.policy
+        if m is not None and (m.policy.obs_spec, m.policy.action_dim, m.policy.horizon) != (p.obs_spec, p.action_dim,
+                                                                                           p.horizon):
+            raise HandshakeError(f"replica {replica} of {self.keys.base} serves a different spec than the one this "
+                                 "client connected to; restart the client")
+
+    # ------------------------------------------------------------------ act
+    def act(self, obs: Mapping[str, np.ndarray], *, episode: int | str | None = None, step: int = 0,
+            nfe: int | None = None, seed: int | None = None, recording: str | None = None) -> Chunk:
+        """One chunk for stacked observations ``obs[k]: (n_obs_steps, *shape)``.
+
+        Raises PolicyTimeout when no live replica answers within ``timeout`` after ``retries``
+        retries, PolicyError when the server refuses the request (bad_shape, non_finite, ...).
+        """
+        with self._lock:
+            rid = next(self._ids)
+            self.counters["requests"] += 1
+        payload = encode(ActRequest(id=rid, obs=dict(obs), episode=episode, step=step, nfe=nfe, seed=seed,
+                                    recording=recording))
+        avoid: set[str] = set()
+        failovers = 0
+        last = "no live replica"
+        for attempt in range(1 + self.retries):
+            replica = self._pick(avoid, wait=self.timeout)
+            if replica is None:
+                last = f"no live replica of {self.keys.base} appeared within {self.timeout:.2f} s"
+                break
+            if replica != self._current:
+                if self._current is not None:
+                    failovers += 1
+                    with self._lock:
+                        self.counters["failovers"] += 1
+                    log.warning("failing over from replica %s to %s", self._current, replica)
+                self._check_new_replica(replica)
+                self._current = replica
+            if attempt:
+                with self._lock:
+                    self.counters["retries"] += 1
+            t0 = time.perf_counter()
+            result: ActReply | ErrorReply | None = None
+            for r in self._querier(replica).get(payload=payload):
+                sample = r.ok
+                if sample is not None:
+                    result = decode_reply(sample.payload.to_bytes())
+                else:
+                    try:
+                        result = decode_reply(r.err.payload.to_bytes())
+                    except ProtocolError:  # a Zenoh error, e.g. 'Timeout'
+                        last = f"replica {replica}: {r.err.payload.to_string()}"
+                break  # one reply per request: do not wait for the final message
+            rtt = (time.perf_counter() - t0) * 1e3
+            if isinstance(result, ActReply):
+                return self._chunk(result, rid, step, rtt, attempt + 1, failovers)
+            if isinstance(result, ErrorReply):
+                if result.code != OVERLOADED:
+                    raise PolicyError(result.code, result.message, result.replica)
+                last = f"replica {replica} is overloaded: {result.message}"
+            elif result is None and last.startswith("no live"):
+                last = f"replica {replica} gave no reply (it is going away)"
+            with self._lock:
+                self.counters["timeouts"] += 1
+            avoid.add(replica)
+        raise PolicyTimeout(f"request {rid} to {self.keys.base} failed after {1 + self.retries} attempt(s) "
+                            f"of {self.timeout:.2f} s: {last}")
+
+    def _chunk(self, rep: ActReply, rid: int, step: int, rtt: float, attempts: int, failovers: int) -> Chunk:
+        if rep.id != rid:
+            raise PolicyError("internal", f"reply for request {rep.id!r} arrived for request {rid}", rep.replica)
+        p = self.meta.policy
+        if rep.actions.shape != (p.horizon, p.action_dim):
+            raise PolicyError("internal", f"chunk of shape {rep.actions.shape}, the meta promised "
+                                          f"({p.horizon}, {p.action_dim})", rep.replica)
+        return Chunk(actions=rep.actions, energy_inv=rep.energy_inv, energy_var=rep.energy_var, step=step,
+                     rtt_ms=rtt, queue_ms=rep.queue_ms, infer_ms=rep.infer_ms, total_ms=rep.total_ms,
+                     replica=rep.replica, batch=rep.batch, attempts=attempts, failovers=failovers)
+
+    # ------------------------------------------------------------------ misc
+    def stats(self, replica: str | None = None) -> dict:
+        """The stats of one replica (default: the current or any live one)."""
+        replica = replica or self._current or (self.live_replicas() or [None])[0]
+        if replica is None:
+            raise PolicyTimeout(f"no live replica of {self.keys.base}")
+        for buf in _get_all(self.session, self.keys.stats(replica), self.timeout):
+            return decode_stats(buf)
+        raise PolicyTimeout(f"replica {replica} did not answer its stats within {self.timeout:.2f} s")
+
+    def close(self) -> None:
+        try:
+            self._alive_sub.undeclare()
+        except Exception:
+            pass
+        for q in self._queriers.values():
+            try:
+                q.undeclare()
+            except Exception:
+                pass
+        self._queriers.clear()
+        if self._owns:
+            self.session.close()
+
+    def __enter__(self) -> "PolicyClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,28 @@
+"""Open a Zenoh session from :class:`TransportSettings` (shared by client, server and router)."""
+
+from __future__ import annotations
+
+import zenoh
+
+from koopmanflow.protocol.transport import TransportSettings
+
+
+
+def zenoh_config(settings: TransportSettings) -> zenoh.Config:
+    """A zenoh.Config: the settings' config file (if any), then the settings on top."""
+    cfg = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
+    for path, value in settings.json5_items():
+        cfg.insert_json5(path, value)
+    return cfg
+
+
+def open_session(settings: TransportSettings) -> zenoh.Session:
+    """Open a session; raises RuntimeError saying which endpoint / mode failed and what to check."""
+    try:
+        return zenoh.open(zenoh_config(settings))
+    except Exception as e:  # zenoh.ZError: bad config, port in use, no router in client mode
+        raise RuntimeError(
+            f"could not open a Zenoh session (mode={settings.mode}, listen={settings.listen}, "
+            f"connect={settings.connect}): {e}. Check that the port is free, that a router runs at the "
+            "connect endpoint in 'client' mode, and the --zenoh-config file if one is given"
+        ) from e

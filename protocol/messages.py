@@ -1,0 +1,242 @@
+"""Versioned message types of the wire: meta, act request, act reply, error, stats.
+
+Every message is one msgpack map with ``v`` (protocol version) and ``type``; see
+../README.md ("Wire protocol") for the field tables. Parsers check versions first, then types,
+then each field, and raise :class:`ProtocolError` with the code a server replies with.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from .codec import DEFAULT_LIMITS, Limits, packb, unpackb
+from .errors import BAD_REQUEST, ERROR_CODES, VERSION, ProtocolError
+from .policy import PolicyMetadata
+
+PROTOCOL_VERSION = 1
+MAX_NFE = 64
+MAX_ID_CHARS = 128
+_INT64_MAX = 2**63 - 1
+
+
+def _header(msg: Any, expected: str | tuple[str, ...]) -> str:
+    """Check a decoded message's version and type; return the type."""
+    if not isinstance(msg, dict):
+        raise ProtocolError(BAD_REQUEST, f"a message must be a msgpack map, got {type(msg).__name__}")
+    v = msg.get("v")
+    if v is None:
+        raise ProtocolError(BAD_REQUEST, "message has no protocol version field 'v'")
+    if v != PROTOCOL_VERSION:
+        raise ProtocolError(
+            VERSION,
+            f"message speaks protocol version {v!r}, this side speaks {PROTOCOL_VERSION}; "
+            "install matching koopmanflow versions on client and server",
+            _safe_id(msg.get("id")),
+        )
+    t = msg.get("type")
+    allowed = (expected,) if isinstance(expected, str) else expected
+    if t not in allowed:
+        raise ProtocolError(BAD_REQUEST, f"message type {t!r}, expected {' or '.join(allowed)}", _safe_id(msg.get("id")))
+    return t
+
+
+def _safe_id(x: Any) -> int | str | None:
+    """The request id if it is a valid one, else None (so an error reply can still echo it)."""
+    if isinstance(x, bool):
+        return None
+    if isinstance(x, int) and -_INT64_MAX - 1 <= x <= _INT64_MAX:
+        return x
+    if isinstance(x, str) and len(x) <= MAX_ID_CHARS:
+        return x
+    return None
+
+
+def _opt_int(msg: Mapping, key: str, lo: int, hi: int, rid) -> int | None:
+    x = msg.get(key)
+    if x is None:
+        return None
+    if isinstance(x, bool) or not isinstance(x, int) or not lo <= x <= hi:
+        raise ProtocolError(BAD_REQUEST, f"field {key!r} must be an integer in [{lo}, {hi}] or nil, got {x!r}", rid)
+    return x
+
+
+def _opt_str(msg: Mapping, key: str, rid) -> str | None:
+    x = msg.get(key)
+    if x is None:
+        return None
+    if not isinstance(x, str) or len(x) > MAX_ID_CHARS:
+        raise ProtocolError(BAD_REQUEST, f"field {key!r} must be a string of at most {MAX_ID_CHARS} chars or nil", rid)
+    return x
+
+
+@dataclass
+class ActRequest:
+    """Ask for one action chunk. ``obs[k]``: ``(n_obs_steps, *spec.shape)`` in the spec's dtype."""
+
+    id: int | str
+    obs: dict[str, np.ndarray]
+    episode: int | str | None = None
+    step: int = 0
+    nfe: int | None = None
+    seed: int | None = None
+    recording: str | None = None
+
+    def to_wire(self) -> dict:
+        return {
+            "v": PROTOCOL_VERSION, "type": "act", "id": self.id, "episode": self.episode, "step": self.step,
+            "obs": self.obs, "nfe": self.nfe, "seed": self.seed, "recording": self.recording,
+        }
+
+    @classmethod
+    def from_wire(cls, msg: Any) -> "ActRequest":
+        _header(msg, "act")
+        rid = _safe_id(msg.get("id"))
+        if rid is None:
+            raise ProtocolError(
+                BAD_REQUEST, f"field 'id' must be an int64 or a string of at most {MAX_ID_CHARS} chars, got {msg.get('id')!r}"
+            )
+        obs = msg.get("obs")
+        if not isinstance(obs, dict) or not obs:
+            raise ProtocolError(BAD_REQUEST, "field 'obs' must be a non-empty map of name -> ndarray", rid)
+        for k, a in obs.items():
+            if not isinstance(a, np.ndarray):
+                raise ProtocolError(
+                    BAD_REQUEST, f"obs[{k!r}] must be an ndarray (msgpack ext type 1), got {type(a).__name__}", rid
+                )
+        episode = msg.get("episode")
+        if episode is not None and _safe_id(episode) is None:
+            raise ProtocolError(BAD_REQUEST, f"field 'episode' must be an int64, a short string or nil, got {episode!r}", rid)
+        step = _opt_int(msg, "step", 0, _INT64_MAX, rid)
+        return cls(
+            id=rid, obs=obs, episode=episode, step=0 if step is None else step,
+            nfe=_opt_int(msg, "nfe", 1, MAX_NFE, rid), seed=_opt_int(msg, "seed", 0, _INT64_MAX, rid),
+            recording=_opt_str(msg, "recording", rid),
+        )
+
+
+@dataclass
+class ActReply:
+    """One chunk: ``actions`` (T, A) float32, energies of v_inv / v_var (T,), timings in ms."""
+
+    id: int | str
+    actions: np.ndarray
+    energy_inv: np.ndarray
+    energy_var: np.ndarray
+    queue_ms: float = 0.0
+    infer_ms: float = 0.0
+    total_ms: float = 0.0
+    replica: str = ""
+    batch: int = 1
+    nfe: int = 1
+
+    def to_wire(self) -> dict:
+        return {
+            "v": PROTOCOL_VERSION, "type": "act_reply", "id": self.id, "actions": self.actions,
+            "energy_inv": self.energy_inv, "energy_var": self.energy_var,
+            "timing": {"queue_ms": self.queue_ms, "infer_ms": self.infer_ms, "total_ms": self.total_ms},
+            "replica": self.replica, "batch": self.batch, "nfe": self.nfe,
+        }
+
+    @classmethod
+    def from_wire(cls, msg: Mapping) -> "ActReply":
+        try:
+            t = msg.get("timing") or {}
+            a = msg["actions"]
+            if not isinstance(a, np.ndarray) or a.ndim != 2:
+                raise ValueError(f"'actions' must be a 2-d ndarray, got {getattr(a, 'shape', type(a).__name__)}")
+            return cls(
+                id=msg["id"], actions=a, energy_inv=msg["energy_inv"], energy_var=msg["energy_var"],
+                queue_ms=float(t.get("queue_ms", math.nan)), infer_ms=float(t.get("infer_ms", math.nan)),
+                total_ms=float(t.get("total_ms", math.nan)), replica=str(msg.get("replica", "")),
+                batch=int(msg.get("batch", 1)), nfe=int(msg.get("nfe", 0)),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise ProtocolError(BAD_REQUEST, f"malformed act_reply: {e}") from None
+
+
+@dataclass
+class ErrorReply:
+    """A refused or failed request: a code from ERROR_CODES and a message a person can act on."""
+
+    code: str
+    message: str
+    id: int | str | None = None
+    replica: str = ""
+
+    def to_wire(self) -> dict:
+        return {"v": PROTOCOL_VERSION, "type": "error", "id": self.id, "code": self.code, "message": self.message,
+                "replica": self.replica}
+
+    @classmethod
+    def from_wire(cls, msg: Mapping) -> "ErrorReply":
+        code = msg.get("code")
+        if code not in ERROR_CODES:
+            raise ProtocolError(BAD_REQUEST, f"error reply with unknown code {code!r}")
+        return cls(code=code, message=str(msg.get("message", "")), id=_safe_id(msg.get("id")),
+                   replica=str(msg.get("replica", "")))
+
+    def to_exception(self) -> ProtocolError:
+        return ProtocolError(self.code, self.message, self.id)
+
+
+@dataclass
+class Meta:
+    """A replica's first word: who it is and what it serves (answered on ``<prefix>/<policy>/meta``)."""
+
+    policy: PolicyMetadata
+    replica: str
+    max_batch: int = 1
+    server_version: str = ""
+    max_message_bytes: int = DEFAULT_LIMITS.max_message_bytes
+    extra: dict = field(default_factory=dict)
+
+    def to_wire(self) -> dict:
+        return {"v": PROTOCOL_VERSION, "type": "meta", "policy": self.policy.to_wire(), "replica": self.replica,
+                "max_batch": self.max_batch, "server_version": self.server_version,
+                "max_message_bytes": self.max_message_bytes, "extra": self.extra}
+
+    @classmethod
+    def from_wire(cls, msg: Any) -> "Meta":
+        _header(msg, "meta")
+        try:
+            return cls(policy=PolicyMetadata.from_wire(msg["policy"]), replica=str(msg["replica"]),
+                       max_batch=int(msg.get("max_batch", 1)), server_version=str(msg.get("server_version", "")),
+                       max_message_bytes=int(msg.get("max_message_bytes", DEFAULT_LIMITS.max_message_bytes)),
+                       extra=dict(msg.get("extra") or {}))
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise ProtocolError(BAD_REQUEST, f"malformed meta message: {type(e).__name__}: {e}") from None
+
+
+def encode(msg: ActRequest | ActReply | ErrorReply | Meta) -> bytes:
+    """Bytes of one message."""
+    return packb(msg.to_wire())
+
+
+def decode_request(buf: bytes | memoryview, limits: Limits = DEFAULT_LIMITS) -> ActRequest:
+    """Parse an act request; raises ProtocolError with the code to reply with."""
+    return ActRequest.from_wire(unpackb(buf, limits))
+
+
+def decode_reply(buf: bytes | memoryview, limits: Limits = DEFAULT_LIMITS) -> ActReply | ErrorReply:
+    """Parse what an act queryable answered: a chunk or an error."""
+    msg = unpackb(buf, limits)
+    t = _header(msg, ("act_reply", "error"))
+    return ActReply.from_wire(msg) if t == "act_reply" else ErrorReply.from_wire(msg)
+
+
+def decode_meta(buf: bytes | memoryview, limits: Limits = DEFAULT_LIMITS) -> Meta:
+    return Meta.from_wire(unpackb(buf, limits))
+
+
+def encode_stats(stats: Mapping[str, Any]) -> bytes:
+    return packb({"v": PROTOCOL_VERSION, "type": "stats", **stats})
+
+
+def decode_stats(buf: bytes | memoryview) -> dict:
+    msg = unpackb(buf)
+    _header(msg, "stats")
+    return msg

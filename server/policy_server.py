@@ -1,0 +1,251 @@
+"""`PolicyServer`: serves one `Policy` over Zenoh, batching queued requests into one `infer` call.
+
+Threads: Zenoh's callback thread only stamps each act query and puts it on a queue (or refuses it
+at once with `overloaded` when the queue is full); one worker thread takes whatever is queued, up
+to ``max_batch``, decodes and validates each request, runs the valid ones through ``infer`` at once
+(grouped by NFE) and replies. The worker never waits for a batch to fill, so an idle server adds no
+delay to a lone client. meta and stats are answered from the callback (no model work).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import traceback
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+import koopmanflow
+from koopmanflow.protocol import (DEFAULT_LIMITS, INTERNAL, OVERLOADED, ActReply, ErrorReply, Limits, Meta, Policy,
+                                  PolicyKeys, ProtocolError, decode_request, encode, encode_stats, new_replica_id)
+
+from .stats import ServerStats
+from koopmanflow.protocol.validate import validate_obs
+
+log = logging.getLogger("koopmanflow.server")
+_STOP = object()
+
+
+@dataclass
+class ServerConfig:
+    """What one replica serves under which keys.
+
+    name: the policy's key chunk (default: the policy's metadata name).
+    max_batch: most requests run in one forward pass (1 turns batching off).
+    max_queue: queued requests beyond which new ones are refused with `overloaded`.
+    """
+
+    prefix: str = "kf"
+    name: str | None = None
+    replica: str | None = None
+    max_batch: int = 16
+    max_queue: int = 256
+    limits: Limits = DEFAULT_LIMITS
+
+    def __post_init__(self):
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
+        if self.max_queue < self.max_batch:
+            raise ValueError(f"max_queue ({self.max_queue}) must be >= max_batch ({self.max_batch})")
+
+
+class PolicyServer:
+    """Declare the queryables and the liveliness token of one replica on an open Zenoh session.
+
+    Use as a context manager, or ``start()`` / ``stop()``. ``stop()`` withdraws the liveliness
+    token and the act queryable first, then answers every request already queued, then returns.
+    """
+
+    def __init__(self, policy: Policy, session: zenoh.Session, config: ServerConfig | None = None):
+        self.policy = policy
+        self.session = session
+        self.config = config or ServerConfig()
+        self.meta_policy = policy.metadata
+        self.replica = self.config.replica or new_replica_id()
+        self.keys = PolicyKeys(policy=self.config.name or self.meta_policy.name, prefix=self.config.prefix)
+        self.stats = ServerStats()
+        self.meta = Meta(
+            policy=self.meta_policy, replica=self.replica, max_batch=self.config.max_batch,
+            server_version=koopmanflow.__version__, max_message_bytes=self.config.limits.max_message_bytes,
+        )
+        self._meta_bytes = encode(self.meta)
+        self._act_key = self.keys.act(self.replica)
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._worker: threading.Thread | None = None
+        self._entities: list = []
+        self._act = None
+        self._token = None
+        self._stopped = threading.Event()
+        self._lock = threading.Lock()
+
+    @property
+    def act_key(self) -> str:
+        """The key this replica answers act requests on."""
+        return self._act_key
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self) -> "PolicyServer":
+        self._worker = threading.Thread(target=self._run, name=f"kf-worker-{self.replica}", daemon=True)
+        self._worker.start()
+        s = self.session
+        self._entities.append(s.declare_queryable(self.keys.meta, self._on_meta))
+        self._entities.append(s.declare_queryable(self.keys.stats(self.replica), self._on_stats))
+        self._act = s.declare_queryable(self._act_key, self._on_act)
+        self._token = s.liveliness().declare_token(self.keys.alive(self.replica))
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Stop taking requests, answer the queued ones, undeclare everything. Idempotent."""
+        with self._lock:
+            if self._stopped.is_set():
+                return
+            self._stopped.set()
+        for ent in (self._token, self._act):
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # session already closed
+                    pass
+        self._queue.put(_STOP)
+        if self._worker is not None:
+            self._worker.join(timeout)
+        # anything that slipped in after the stop marker is refused, never left hanging
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if item is not _STOP:
+                self._refuse(item[0], OVERLOADED, "the replica is shutting down; retry on another replica")
+        for ent in self._entities:
+            try:
+                ent.undeclare()
+            except Exception:
+                pass
+        self._entities.clear()
+
+    def __enter__(self) -> "PolicyServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ---------------------------------------------------------------- Zenoh callbacks (keep them short)
+    def _on_act(self, q: zenoh.Query) -> None:
+        self.stats.arrived()
+        if self._stopped.is_set():
+            self._refuse(q, OVERLOADED, "the replica is shutting down; retry on another replica")
+        elif self._queue.qsize() >= self.config.max_queue:
+            self._refuse(q, OVERLOADED, f"the queue is full ({self.config.max_queue} requests); retry later or "
+                                        "on another replica, or start more replicas")
+        else:
+            self._queue.put((q, time.perf_counter()))
+
+    def _on_meta(self, q: zenoh.Query) -> None:
+        with q:
+            q.reply(self.keys.meta, self._meta_bytes)
+
+    def _on_stats(self, q: zenoh.Query) -> None:
+        snap = self.stats.snapshot()
+        snap.update(replica=self.replica, policy=self.keys.policy, queued=self._queue.qsize(),
+                    max_batch=self.config.max_batch)
+        with q:
+            q.reply(self.keys.stats(self.replica), encode_stats(snap))
+
+    # ---------------------------------------------------------------- worker
+    def _run(self) -> None:
+        get, get_nowait, n_max = self._queue.get, self._queue.get_nowait, self.config.max_batch
+        while True:
+            item = get()
+            if item is _STOP:
+                return
+            batch = [item]
+            stop = False
+            while len(batch) < n_max:
+                try:
+                    item = get_nowait()
+                except queue.Empty:
+                    break
+                if item is _STOP:
+                    stop = True
+                    break
+                batch.append(item)
+            try:
+                self._process(batch)
+            except Exception:  # never let the worker die: answer everything in the batch
+                log.error("worker failed on a batch:\n%s", traceback.format_exc())
+                for q, _ in batch:
+                    self._refuse(q, INTERNAL, "the server failed on this batch; see the server log")
+            if stop:
+                return
+
+    def _process(self, batch: list) -> None:
+        t_start = time.perf_counter()
+        limits, meta = self.config.limits, self.meta_policy
+        groups: dict[int, list] = defaultdict(list)
+        for q, t_arr in batch:
+            try:
+                payload = q.payload
+                req = decode_request(b"" if payload is None else payload.to_bytes(), limits)
+                obs = validate_obs(req, meta)
+            except ProtocolError as e:
+                self._refuse(q, e.code, e.message, e.request_id)
+                continue
+            groups[req.nfe or meta.default_nfe].append((q, t_arr, req, obs))
+        for nfe, items in groups.items():
+            self._infer_group(nfe, items, t_start)
+
+    def _infer_group(self, nfe: int, items: list, t_start: float) -> None:
+        n = len(items)
+        try:
+            if n == 1:  # a copy: decoded arrays are read-only views on the message
+                stacked = {k: np.array(v[None]) for k, v in items[0][3].items()}
+            else:
+                stacked = {k: np.stack([it[3][k] for it in items]) for k in self.meta_policy.obs_spec}
+            t0 = time.perf_counter()
+            out = self.policy.infer(stacked, nfe=nfe, seeds=[it[2].seed for it in items])
+            t1 = time.perf_counter()
+            actions = np.asarray(out["actions"], dtype=np.float32)
+            e_inv = np.asarray(out["energy_inv"], dtype=np.float32)
+            e_var = np.asarray(out["energy_var"], dtype=np.float32)
+            T, A = self.meta_policy.horizon, self.meta_policy.action_dim
+            if actions.shape != (n, T, A) or e_inv.shape != (n, T) or e_var.shape != (n, T):
+                raise RuntimeError(f"policy returned actions {actions.shape}, energies {e_inv.shape}/{e_var.shape}; "
+                                   f"expected ({n}, {T}, {A}) and ({n}, {T})")
+        except Exception as e:
+            log.error("policy.infer failed (batch of %d, nfe %d):\n%s", n, nfe, traceback.format_exc())
+            for q, _, req, _ in items:
+                self._refuse(q, INTERNAL, f"inference failed: {type(e).__name__}: {e}", req.id)
+            return
+        infer_ms = (t1 - t0) * 1e3
+        self.stats.batch(n, infer_ms)
+        for i, (q, t_arr, req, _) in enumerate(items):
+            queue_ms = (t_start - t_arr) * 1e3
+            total_ms = (time.perf_counter() - t_arr) * 1e3
+            rep = ActReply(id=req.id, actions=actions[i], energy_inv=e_inv[i], energy_var=e_var[i],
+                           queue_ms=queue_ms, infer_ms=infer_ms, total_ms=total_ms, replica=self.replica,
+                           batch=n, nfe=nfe)
+            try:
+                q.reply(self._act_key, encode(rep))
+                self.stats.replied(queue_ms, total_ms)
+            except Exception as e:  # the querier may be gone; nothing to answer
+                log.debug("reply to %s failed: %s", req.id, e)
+            finally:
+                q.drop()
+
+    def _refuse(self, q: zenoh.Query, code: str, message: str, request_id=None) -> None:
+        self.stats.error(code)
+        try:
+            q.reply_err(encode(ErrorReply(code=code, message=message, id=request_id, replica=self.replica)))
+        except Exception as e:
+            log.debug("error reply failed: %s", e)
+        finally:
+            try:
+                q.drop()
+            except Exception:
+                pass

@@ -1,0 +1,57 @@
+"""`kf-router`: a Zenoh router run from Python, for clients in 'client' mode and single-host setups.
+
+    kf-router --listen tcp/0.0.0.0:7447
+
+(no zenohd binary can be had here; production fleets may use the eclipse/zenoh image instead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from koopmanflow.protocol import TransportSettings
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def run_router(listen: list[str], stop: threading.Event, config_file: str | None = None,
+               low_latency: bool = False, on_ready=None) -> None:
+    """Run a router until ``stop`` is set."""
+    from koopmanflow.client.session import open_session
+
+    settings = TransportSettings(mode="router", listen=listen, config_file=config_file, low_latency=low_latency)
+    session = open_session(settings)
+    try:
+        print(f"kf-router: routing on {', '.join(listen)} (zid {session.zid()})", flush=True)
+        if on_ready is not None:
+            on_ready(session)
+        stop.wait()
+    finally:
+        session.close()
+    print("kf-router: stopped", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="kf-router", description="A Zenoh router for kf-serve / kf-client in "
+                                 "client mode.")
+    ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help=f"repeatable; default {DEFAULT_LISTEN}")
+    ap.add_argument("--zenoh-config", default=None, metavar="FILE")
+    ap.add_argument("--low-latency", action="store_true")
+    a = ap.parse_args(argv)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        run_router(a.listen or [DEFAULT_LISTEN], stop, a.zenoh_config, a.low_latency)
+    except RuntimeError as e:
+        print(f"kf-router: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""`kf-serve`: load a checkpoint, warm it up and serve it over Zenoh until SIGINT / SIGTERM.
+
+    kf-serve --ckpt ckpts/bucket [--name bucket] [--listen tcp/0.0.0.0:7447] [--max-batch 16]
+
+A thin layer over :func:`serve`, which tests call directly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from dataclasses import dataclass, field
+
+from koopmanflow.protocol import TransportSettings
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+@dataclass
+class ServeArgs:
+    """Everything kf-serve takes (see ``kf-serve --help``)."""
+
+    ckpt: str
+    name: str | None = None
+    prefix: str = "kf"
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    mode: str = "peer"
+    device: str = "cpu"
+    nfe: int | None = None
+    max_batch: int = 16
+    max_queue: int = 256
+    zenoh_config: str | None = None
+    low_latency: bool = False
+    replica: str | None = None
+    threads: int | None = None
+
+    def transport(self) -> TransportSettings:
+        listen = list(self.listen)
+        if not listen and self.mode == "peer" and not self.zenoh_config:
+            listen = [DEFAULT_LISTEN]
+        return TransportSettings(mode=self.mode, listen=listen if (listen or self.mode == "client") else None,
+                                 connect=list(self.connect), config_file=self.zenoh_config,
+                                 low_latency=self.low_latency)
+
+
+def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
+    """Serve until ``stop`` is set; returns the final stats. ``on_ready(server)`` runs once serving."""
+    from koopmanflow.client.session import open_session
+
+    from .local_policy import LocalPolicy
+    from .policy_server import PolicyServer, ServerConfig
+
+    settings = args.transport()  # validate flags before the (slow) model load
+    policy = LocalPolicy.load(args.ckpt, device=args.device, nfe=args.nfe, name=args.name, threads=args.threads)
+    policy.warmup()
+    session = open_session(settings)
+    try:
+        server = PolicyServer(policy, session, ServerConfig(prefix=args.prefix, name=args.name,
+                                                            replica=args.replica, max_batch=args.max_batch,
+                                                            max_queue=args.max_queue))
+        with server:
+            md = policy.metadata
+            where = ", ".join(settings.listen or []) or "zenoh default"
+            via = f" via {', '.join(settings.connect)}" if settings.connect else ""
+            print(f"kf-serve: serving {md.name!r} ({md.num_params / 1e6:.2f}M params, T={md.horizon}, "
+                  f"A={md.action_dim}, nfe {md.default_nfe}, {args.device}) on {server.act_key} | "
+                  f"{settings.mode} listening on {where}{via} | max-batch {args.max_batch} | "
+                  f"replica {server.replica}", flush=True)
+            if on_ready is not None:
+                on_ready(server)
+            stop.wait()
+        final = server.stats.snapshot()
+    finally:
+        session.close()
+    print(f"kf-serve: stopped after {final['received']} requests ({final['ok']} answered, "
+          f"{sum(final['errors'].values())} refused)", flush=True)
+    return final
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="kf-serve", description="Serve a KoopmanFlow checkpoint over Zenoh: "
+                                 "action-chunk queries on <prefix>/<name>/act/<replica>.")
+    ap.add_argument("--ckpt", required=True, metavar="DIR", help="checkpoint directory (kf-train output)")
+    ap.add_argument("--name", default=None, help="policy key chunk (default: the checkpoint's name)")
+    ap.add_argument("--prefix", default="kf")
+    ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help=f"repeatable; default {DEFAULT_LISTEN} in peer mode (use tcp/0.0.0.0:7447 to serve "
+                         "other machines)")
+    ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                    help="a router (client mode) or another peer; repeatable")
+    ap.add_argument("--mode", choices=["peer", "client"], default="peer")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
+    ap.add_argument("--nfe", type=int, default=None, help="default function evaluations per chunk")
+    ap.add_argument("--max-batch", type=int, default=16, help="most queued requests run in one forward pass")
+    ap.add_argument("--max-queue", type=int, default=256, help="queued requests beyond which it answers overloaded")
+    ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config, loaded first")
+    ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
+    ap.add_argument("--replica", default=None, help="replica id (default: random)")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    a = build_parser().parse_args(argv)
+    args = ServeArgs(ckpt=a.ckpt, name=a.name, prefix=a.prefix, listen=a.listen or [], connect=a.connect or [],
+                     mode=a.mode, device=a.device, nfe=a.nfe, max_batch=a.max_batch, max_queue=a.max_queue,
+                     zenoh_config=a.zenoh_config, low_latency=a.low_latency, replica=a.replica,
+                     threads=a.threads)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        serve(args, stop)
+    except Exception as e:  # CheckpointError, bad flags, port in use: one clear line, no traceback
+        if type(e).__name__ not in ("CheckpointError", "ValueError", "RuntimeError", "FileNotFoundError"):
+            raise
+        print(f"kf-serve: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
