@@ -1,0 +1,209 @@
+"""Collect scripted-expert demonstrations into a zarr replay buffer (``kf-collect``).
+
+Why: training needs demonstrations. As in DP3, only successful episodes are kept: the expert
+runs attempt after attempt (attempt k resets with seed ``seed + k``) until ``episodes`` successes
+are stored or ``max_attempts`` (default ``2 * episodes + 10``) is reached, which is reported.
+An episode counts as a success when ``info["success"]`` holds at its last step (the env ends
+episodes at its horizon, or at the first success for envs that terminate on success).
+
+Each stored step pairs the observation seen with the action the expert took from it. The file is
+written atomically (see envs/replay_buffer.py).
+
+    kf-collect --env dexart-bucket --episodes 100 --out data/bucket.zarr [--seed 0]
+               [--instances seen|unseen] [--image] [--max-attempts N] [--overwrite]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from koopmanflow.envs.registry import check_env_id, family
+
+
+@dataclass
+class CollectSummary:
+    """What a collection run did (printed as JSON by kf-collect, stored in the zarr attrs too)."""
+
+    env_id: str
+    out: str
+    episodes: int  # successful episodes stored
+    episodes_requested: int
+    attempts: int
+    max_attempts: int
+    reached_cap: bool
+    expert_success_rate: float  # successes / attempts
+    steps_stored: int
+    steps_total: int  # every env step, failed attempts included
+    steps_per_s: float  # env + expert steps per wall-clock second
+    seconds: float
+    seed: int
+    instances: str | None
+    image: bool
+
+
+def env_kwargs(env_id: str, instances: str = "seen", image: bool = False) -> dict[str, Any]:
+    """Constructor kwargs for ``env_id``: ``instances`` only applies to dexart-* tasks."""
+    kwargs: dict[str, Any] = {"image": bool(image)}
+    if family(env_id) == "dexart":
+        if instances not in ("seen", "unseen"):
+            raise ValueError(f"instances must be 'seen' or 'unseen'; got {instances!r}")
+        kwargs["instances"] = instances
+    elif instances != "seen":
+        raise ValueError(
+            f"--instances applies to dexart-* tasks only (they have seen/unseen object sets); {env_id} has none"
+        )
+    return kwargs
+
+
+def run_episode(env, expert, seed: int, image: bool) -> tuple[dict[str, np.ndarray], bool]:
+    """One expert episode from ``reset(seed=seed)``; returns the step arrays and its success."""
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    keys = {"state": "agent_pos", "point_cloud": "point_cloud"}
+    if image:
+        keys["img"] = "image"
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in [*keys, "action"]}
+    success = False
+    while True:
+        action = np.asarray(expert.act(obs), dtype=np.float32)
+        for zname, okey in keys.items():
+            rows[zname].append(obs[okey])
+        rows["action"].append(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            success = bool(info.get("success", False))
+            break
+    return {k: np.stack(v) for k, v in rows.items()}, success
+
+
+def collect(
+    env_id: str,
+    episodes: int,
+    out: str | Path,
+    seed: int = 0,
+    instances: str = "seen",
+    image: bool = False,
+    max_attempts: int | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    env_options: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Roll the expert of ``env_id`` until ``episodes`` successes are stored in ``out`` (zarr).
+
+    Returns the :class:`CollectSummary` as a dict. If the attempt cap is hit first, the
+    successes so far are still written (with ``reached_cap`` true in the summary and the attrs);
+    if there are none, nothing is written and a RuntimeError says so. ``env_options`` are extra
+    constructor kwargs for the env (e.g. ``{"horizon": 100}``).
+    """
+    from tqdm import tqdm
+
+    from koopmanflow.envs.experts import make_expert
+    from koopmanflow.envs.registry import make_env
+    from koopmanflow.envs.replay_buffer import ZarrDemoWriter
+
+    check_env_id(env_id)
+    if int(episodes) < 1:
+        raise ValueError(f"episodes must be >= 1; got {episodes}")
+    cap = int(max_attempts) if max_attempts is not None else 2 * int(episodes) + 10
+    if cap < episodes:
+        raise ValueError(f"max_attempts ({cap}) must be >= episodes ({episodes})")
+    kwargs = env_kwargs(env_id, instances, image)
+    kwargs.update(env_options or {})
+    out = Path(out)
+    if out.exists() and not overwrite:  # fail before minutes of work, not after
+        raise FileExistsError(f"{out} already exists; pass --overwrite or choose another --out")
+
+    env = make_env(env_id, **kwargs)
+    try:
+        expert = make_expert(env_id, env, seed)
+        space = env.observation_space
+        writer = ZarrDemoWriter(
+            out,
+            state_dim=space["agent_pos"].shape[0],
+            action_dim=env.action_space.shape[0],
+            num_points=space["point_cloud"].shape[0],
+            image=image,
+            overwrite=overwrite,
+        )
+        with writer:
+            attempts = successes = steps_total = 0
+            t0 = time.perf_counter()
+            bar = tqdm(total=episodes, desc=f"kf-collect {env_id}", unit="ep", disable=not progress, file=sys.stderr)
+            while successes < episodes and attempts < cap:
+                arrays, ok = run_episode(env, expert, seed + attempts, image)
+                attempts += 1
+                steps_total += len(arrays["action"])
+                if ok:
+                    writer.add_episode(**arrays)
+                    successes += 1
+                    bar.update(1)
+                elapsed = time.perf_counter() - t0
+                bar.set_postfix(attempts=attempts, success=f"{successes / attempts:.2f}",
+                                steps_s=f"{steps_total / max(elapsed, 1e-9):.0f}")
+            bar.close()
+            seconds = time.perf_counter() - t0
+            summary = CollectSummary(
+                env_id=env_id, out=str(out), episodes=successes, episodes_requested=int(episodes),
+                attempts=attempts, max_attempts=cap, reached_cap=successes < episodes,
+                expert_success_rate=successes / max(attempts, 1), steps_stored=writer.n_steps,
+                steps_total=steps_total, steps_per_s=steps_total / max(seconds, 1e-9), seconds=seconds,
+                seed=int(seed), instances=kwargs.get("instances"), image=bool(image),
+            )
+            if successes == 0:
+                raise RuntimeError(
+                    f"the {env_id} expert succeeded in none of {attempts} attempts; nothing was written to {out}"
+                )
+            attrs = {k: v for k, v in asdict(summary).items() if v is not None}
+            attrs.pop("out")
+            writer.commit(attrs)
+    finally:
+        env.close()
+    return asdict(summary)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="kf-collect",
+        description="Collect successful scripted-expert episodes into a DP3/ManiFlow zarr replay buffer.",
+    )
+    p.add_argument("--env", required=True, help="env id, e.g. dexart-bucket, metaworld-assembly, adroit-door")
+    p.add_argument("--episodes", type=int, required=True, help="successful episodes to keep")
+    p.add_argument("--out", required=True, help="output folder, e.g. data/bucket.zarr")
+    p.add_argument("--seed", type=int, default=0, help="attempt k resets with seed + k (default 0)")
+    p.add_argument("--instances", choices=["seen", "unseen"], default="seen", help="dexart object set")
+    p.add_argument("--image", action="store_true", help="also record 84x84 RGB images (data/img)")
+    p.add_argument("--max-attempts", type=int, default=None, help="attempt cap (default 2 * episodes + 10)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    a = p.parse_args(argv)
+    try:
+        summary = collect(
+            a.env, a.episodes, a.out, seed=a.seed, instances=a.instances, image=a.image,
+            max_attempts=a.max_attempts, overwrite=a.overwrite, progress=not a.no_progress,
+        )
+    except (ValueError, FileExistsError, NotImplementedError, RuntimeError) as e:
+        print(f"kf-collect: error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"kf-collect: {summary['episodes']}/{summary['episodes_requested']} episodes in {summary['attempts']} "
+        f"attempts (cap {summary['max_attempts']}), expert success rate {summary['expert_success_rate']:.3f}, "
+        f"{summary['steps_per_s']:.1f} steps/s, {summary['seconds']:.1f} s -> {summary['out']}",
+        file=sys.stderr,
+    )
+    print(json.dumps(summary))
+    if summary["reached_cap"]:
+        print(f"kf-collect: attempt cap {summary['max_attempts']} reached before {summary['episodes_requested']} "
+              "successes; raise --max-attempts to collect more", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

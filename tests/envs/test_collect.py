@@ -1,0 +1,138 @@
+"""kf-collect and the zarr writer with a real env and real files: layout, atomicity, errors."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import zarr  # noqa: E402
+
+from koopmanflow.envs.collect import collect, main  # noqa: E402
+from koopmanflow.envs.replay_buffer import ZarrDemoWriter  # noqa: E402
+
+
+def _episode(n, s=9, a=4, p=512, img=False, seed=0):
+    rng = np.random.default_rng(seed)
+    out = {"state": rng.random((n, s), dtype=np.float32), "action": rng.random((n, a), dtype=np.float32),
+           "point_cloud": rng.random((n, p, 3), dtype=np.float32)}
+    if img:
+        out["img"] = rng.integers(0, 255, (n, 84, 84, 3), dtype=np.uint8)
+    return out
+
+
+def test_collect_writes_the_dp3_layout(tmp_path):
+    out = tmp_path / "reach.zarr"
+    summary = collect("metaworld-reach", 2, out, seed=5, progress=False)
+    assert summary["episodes"] == 2 and summary["attempts"] >= 2 and not summary["reached_cap"]
+    assert 0 < summary["expert_success_rate"] <= 1 and summary["steps_per_s"] > 0
+    root = zarr.open_group(str(out), mode="r")
+    assert root["data/state"].metadata.zarr_format == 2
+    ends = root["meta/episode_ends"][:]
+    assert ends.dtype == np.int64 and len(ends) == 2 and ends[-1] == summary["steps_stored"]
+    n = int(ends[-1])
+    assert root["data/state"].shape == (n, 9) and root["data/state"].dtype == np.float32
+    assert root["data/action"].shape == (n, 4) and root["data/action"].dtype == np.float32
+    assert root["data/point_cloud"].shape == (n, 512, 3)
+    assert "img" not in root["data"]
+    assert np.all(np.abs(root["data/action"][:]) <= 1.0)
+    attrs = dict(root.attrs)
+    for key in ("env_id", "seed", "expert_success_rate", "attempts", "created_by", "koopmanflow_version"):
+        assert key in attrs
+    assert attrs["env_id"] == "metaworld-reach" and attrs["created_by"] == "kf-collect" and attrs["seed"] == 5
+    assert not list(tmp_path.glob("*.tmp-*"))
+    # the policy's reader loads it (it is the lead's module; only numpy + zarr are needed)
+    dataset = pytest.importorskip("koopmanflow.policy.dataset")
+    buf = dataset.load_replay_buffer(out)
+    assert buf.n_episodes == 2 and buf.data["agent_pos"].shape == (n, 9)
+
+
+def test_cli_with_images_prints_json(tmp_path, capsys):
+    out = tmp_path / "press.zarr"
+    rc = main(["--env", "metaworld-button-press", "--episodes", "1", "--out", str(out), "--image", "--no-progress"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["episodes"] == 1 and summary["image"] is True
+    img = zarr.open_group(str(out), mode="r")["data/img"]
+    assert img.dtype == np.uint8 and img.shape[1:] == (84, 84, 3) and img.shape[0] == summary["steps_stored"]
+    # an existing output is refused before any work, with a hint
+    assert main(["--env", "metaworld-button-press", "--episodes", "1", "--out", str(out), "--no-progress"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+
+def test_bad_arguments_are_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="dexart"):
+        collect("metaworld-reach", 1, tmp_path / "x.zarr", instances="unseen", progress=False)
+    with pytest.raises(ValueError, match="unknown env id"):
+        collect("metaworld-rech", 1, tmp_path / "x.zarr", progress=False)
+    with pytest.raises(NotImplementedError, match="no scripted expert"):
+        collect("adroit-pen", 1, tmp_path / "x.zarr", progress=False)
+    assert not list(tmp_path.iterdir())
+
+
+def test_no_success_writes_nothing(tmp_path):
+    out = tmp_path / "never.zarr"
+    with pytest.raises(RuntimeError, match="none of 2 attempts"):
+        collect("metaworld-reach", 1, out, max_attempts=2, progress=False, env_options={"horizon": 2})
+    assert not list(tmp_path.iterdir())
+
+
+def test_failed_write_leaves_nothing(tmp_path):
+    out = tmp_path / "fail.zarr"
+    with pytest.raises(ValueError, match="NaN"):
+        with ZarrDemoWriter(out, state_dim=9, action_dim=4, num_points=512) as w:
+            w.add_episode(**_episode(5))
+            bad = _episode(3)
+            bad["action"][1, 0] = np.nan
+            w.add_episode(**bad)
+    assert not list(tmp_path.iterdir())
+
+
+def test_writer_roundtrip_and_overwrite(tmp_path):
+    out = tmp_path / "rt.zarr"
+    eps = [_episode(n, img=True, seed=n) for n in (3, 7, 2)]
+    with ZarrDemoWriter(out, state_dim=9, action_dim=4, num_points=512, image=True) as w:
+        for e in eps:
+            w.add_episode(**e)
+        w.commit({"env_id": "test"})
+    root = zarr.open_group(str(out), mode="r")
+    np.testing.assert_array_equal(root["meta/episode_ends"][:], [3, 10, 12])
+    np.testing.assert_array_equal(root["data/point_cloud"][3:10], eps[1]["point_cloud"])
+    np.testing.assert_array_equal(root["data/img"][10:], eps[2]["img"])
+    with pytest.raises(FileExistsError):
+        ZarrDemoWriter(out, state_dim=9, action_dim=4, num_points=512)
+    with ZarrDemoWriter(out, state_dim=9, action_dim=4, num_points=512, overwrite=True) as w:
+        w.add_episode(**_episode(4))
+        w.commit()
+    assert zarr.open_group(str(out), mode="r")["meta/episode_ends"][:].tolist() == [4]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rt.zarr"]
+
+
+def test_killed_collection_leaves_no_complete_looking_file(tmp_path):
+    out = tmp_path / "killed.zarr"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "koopmanflow.envs.collect", "--env", "metaworld-reach", "--episodes", "500",
+         "--out", str(out), "--no-progress"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        tmp = out.parent / f"{out.name}.tmp-{proc.pid}"
+        # wait until at least one episode is inside the temporary store, then kill hard
+        while time.monotonic() < deadline and not (tmp / "data" / "action" / "0.0").exists():
+            assert proc.poll() is None, "kf-collect exited early"
+            time.sleep(0.2)
+        assert tmp.exists(), "kf-collect never started writing"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert not out.exists()
+    # the next writer for the same path removes the dead process's temporary folder
+    with ZarrDemoWriter(out, state_dim=9, action_dim=4, num_points=512) as w:
+        w.add_episode(**_episode(2))
+        w.commit()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["killed.zarr"]

@@ -1,0 +1,106 @@
+"""dexart-* envs on real MuJoCo: gymnasium's checker, determinism, spaces, point clouds, experts."""
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+from koopmanflow.envs.dexart_env import WORKSPACE, DexArtEnv  # noqa: E402
+from koopmanflow.envs.dexart_experts import make_dexart_expert  # noqa: E402
+from koopmanflow.envs.dexart_objects import TASKS, instance_params  # noqa: E402
+
+# tasks whose scripted expert is tested to succeed (see /work/notes/readme_dexart.md for rates)
+EXPERT_TASKS = ("bucket",)
+
+
+@pytest.fixture(params=TASKS)
+def env(request):
+    e = DexArtEnv(request.param)
+    yield e
+    e.close()
+
+
+def test_check_env(env):
+    check_env(env, skip_render_check=True)
+
+
+def test_same_seed_same_observations_and_spaces(env):
+    o1, _ = env.reset(seed=3)
+    a = env.action_space.sample()
+    s1 = env.step(a)[0]
+    o2, _ = env.reset(seed=3)
+    s2 = env.step(a)[0]
+    for k in o1:
+        assert np.array_equal(o1[k], o2[k]) and np.array_equal(s1[k], s2[k]), k
+    assert env.observation_space.contains(o1) and env.observation_space.contains(s1)
+    assert o1["agent_pos"].shape == (30,) and o1["point_cloud"].shape == (512, 3)
+    o3, _ = env.reset(seed=4)
+    assert not np.array_equal(o1["point_cloud"], o3["point_cloud"]), "another seed moves the object"
+
+
+def test_point_cloud_in_workspace_and_on_object(env):
+    obs, info = env.reset(seed=0)
+    pc = obs["point_cloud"]
+    lo, hi = (np.float32(v) for v in WORKSPACE)
+    assert np.all(pc >= lo) and np.all(pc <= hi)
+    # distance of each point to the nearest object geom centre-ish: use the object's bounding box
+    m, d = env.model, env.data
+    geoms = np.flatnonzero(env._inst.object_geom)
+    centres = d.geom_xpos[geoms]
+    lo_o = centres.min(0) - m.geom_rbound[geoms].max()
+    hi_o = centres.max(0) + m.geom_rbound[geoms].max()
+    on_object = np.all((pc >= lo_o) & (pc <= hi_o), axis=1)
+    assert on_object.mean() > 0.2, f"only {on_object.mean():.0%} of the points lie on the object"
+    assert info["success"] is False and info["events"] == []
+
+
+def test_horizon_truncates_and_info():
+    env = DexArtEnv("faucet")
+    env.reset(seed=0)
+    a = np.zeros(env.action_space.shape, np.float32)
+    for t in range(env.horizon):
+        _, r, term, trunc, info = env.step(a)
+        assert not term and trunc == (t == env.horizon - 1)
+        assert isinstance(info["success"], bool) and isinstance(info["events"], list)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.full(env.action_space.shape, np.nan))
+    env.close()
+
+
+def test_options_image_and_render():
+    env = DexArtEnv("laptop", image=True, num_points=128, render_mode="rgb_array", instances="unseen")
+    obs, info = env.reset(seed=1, options={"instance": 2})
+    assert info["instance"] == 2 and obs["point_cloud"].shape == (128, 3)
+    assert obs["image"].shape == (84, 84, 3) and obs["image"].dtype == np.uint8 and obs["image"].std() > 5
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.std() > 5
+    with pytest.raises(ValueError, match="instance"):
+        env.reset(options={"instance": 99})
+    env.close()
+    with pytest.raises(ValueError, match="unknown dexart task"):
+        DexArtEnv("kettle")
+
+
+def test_seen_and_unseen_instances_differ():
+    for task in TASKS:
+        seen, unseen = instance_params(task, "seen"), instance_params(task, "unseen")
+        assert len(seen) >= 3 and len(unseen) >= 3 and not set(seen) & set(unseen)
+
+
+@pytest.mark.parametrize("task", EXPERT_TASKS)
+def test_expert_succeeds(task):
+    env = DexArtEnv(task)
+    expert = make_dexart_expert(env, seed=0)
+    wins, events = 0, set()
+    for ep in range(3):
+        obs, _ = env.reset(seed=100 + ep)
+        expert.reset()
+        for _ in range(env.horizon):
+            obs, _, _, trunc, info = env.step(expert.act(obs))
+            events.update(info["events"])
+        wins += info["success"]
+    env.close()
+    assert wins >= 2, f"{task} expert succeeded in {wins}/3 episodes"
+    assert {"contact", "grasp"} <= events
