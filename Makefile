@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export RERUN_ANALYTICS ?= false
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo demo-policy test clean
 
 venv: $(STAMP)
 
@@ -19,13 +19,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
 
-# The main job, as far as it is built: make a small synthetic demo set, train `tiny`
-# on it and sample a chunk at NFE 1, printing the v_inv / v_var energies.
+# The main job, as far as it is built: collect a few dexart-bucket demos, train `tiny`,
+# serve it over Zenoh on loopback and run a client on dexart-bucket (scripts/demo.sh).
 demo: $(STAMP)
-	$(BIN)/python -m koopmanflow.policy.demo --out runs/demo
+	BIN=$(BIN) ./scripts/demo.sh
+
+# The model alone: synthetic demos, train `tiny`, one chunk at NFE 1 with its v_inv / v_var energies.
+demo-policy: $(STAMP)
+	$(BIN)/python -m koopmanflow.policy.demo --out runs/demo-policy
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 clean:
 	rm -rf $(VENV) runs
