@@ -47,7 +47,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .camera import PointCloudCamera  # noqa: E402
-from .dexart_hand import BASE_JOINTS, scene_xml  # noqa: E402
+from .dexart_hand import scene_xml  # noqa: E402
 from .dexart_objects import BAIL_LYING, TASKS, instance_params, object_xml  # noqa: E402
 
 FRAME_SKIP = 5

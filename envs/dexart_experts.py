@@ -103,8 +103,7 @@ class BucketExpert(_Scripted):
         self.over = r.uniform(0.3, 0.6)  # fraction of the way to the hinge line the hook moves while lifting
         self.phi = BAIL_LYING
         self.lift_from = None
-        self.frame = None  # (hinge position, bucket rotation)
-        self._freeze()
+        self._freeze()  # self.frame: (hinge position, bucket rotation)
 
     def _freeze(self) -> None:
         d = self.env.data

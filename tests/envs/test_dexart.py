@@ -3,16 +3,15 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-from koopmanflow.envs.dexart_env import WORKSPACE, DexArtEnv  # noqa: E402
+from koopmanflow.envs.dexart_env import SUCCESS_CRITERIA, WORKSPACE, DexArtEnv  # noqa: E402
 from koopmanflow.envs.dexart_experts import make_dexart_expert  # noqa: E402
 from koopmanflow.envs.dexart_objects import TASKS, instance_params  # noqa: E402
 
-# tasks whose scripted expert is tested to succeed (see /work/notes/readme_dexart.md for rates)
-EXPERT_TASKS = ("bucket",)
 
 
 @pytest.fixture(params=TASKS)
@@ -89,8 +88,22 @@ def test_seen_and_unseen_instances_differ():
         assert len(seen) >= 3 and len(unseen) >= 3 and not set(seen) & set(unseen)
 
 
-@pytest.mark.parametrize("task", EXPERT_TASKS)
+def test_bucket_rests_still_after_reset():
+    """The bucket stands on the table at every reset (a table box once launched it on some draws)."""
+    env = DexArtEnv("bucket")
+    for k in range(len(env.params)):
+        for seed in (100, 101, 103, 105):
+            env.reset(seed=seed, options={"instance": k})
+            free = env._inst.free_qadr
+            assert abs(env.data.qpos[free + 2]) < 0.003, (k, seed, env.data.qpos[free:free + 3])
+            obj_vel = env.data.qvel[env.model.jnt_dofadr[env.model.joint("object_free").id]:][:6]
+            assert np.abs(obj_vel).max() < 0.05, (k, seed, obj_vel)
+    env.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
 def test_expert_succeeds(task):
+    """Each task's scripted expert succeeds in 3 seeded episodes (bench/dexart_experts.py measures rates)."""
     env = DexArtEnv(task)
     expert = make_dexart_expert(env, seed=0)
     wins, events = 0, set()
@@ -100,7 +113,11 @@ def test_expert_succeeds(task):
         for _ in range(env.horizon):
             obs, _, _, trunc, info = env.step(expert.act(obs))
             events.update(info["events"])
+        assert trunc
+        assert env.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0, "the simulation went unstable"
         wins += info["success"]
     env.close()
-    assert wins >= 2, f"{task} expert succeeded in {wins}/3 episodes"
-    assert {"contact", "grasp"} <= events
+    assert wins >= 2, f"{task} expert succeeded in {wins}/3 episodes ({SUCCESS_CRITERIA[task]})"
+    assert "contact" in events
+    if task != "faucet":  # the faucet's lever is pushed by the side of the hand, not grasped
+        assert "grasp" in events
