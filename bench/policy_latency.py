@@ -2,7 +2,8 @@
 
     python bench/policy_latency.py [--configs small paper] [--reps 30] [--threads 2]
 
-Per config, in one run (interleaved rounds, medians, so machine noise hits every variant alike):
+Per config, in one run (round-robin: one call of each variant per round, medians, so machine noise
+hits every variant alike):
   koopmanflow NFE 1, the same backbone without HKFFN (cfm) at NFE 1, fm at NFE 10;
   localized DMD over the chunk in the push-through Gram form vs. the naive d x d closed form.
 Writes results/bench_policy.json with hkffn_overhead_ratio, speedup_vs_fm10, dmd_gram_speedup per config.
@@ -72,15 +73,15 @@ def bench_config(name: str, reps: int) -> dict:
             for _ in range(3):
                 f()
         times = {k: [] for k in fns}
-        rounds = 5
-        for _ in range(rounds):  # interleave variants so drift of the machine hits all
+        for _ in range(reps):  # round-robin, one call of each variant per round: machine drift hits all alike
             for k, f in fns.items():
-                times[k] += _timer(f, max(1, reps // rounds) * (5 if k.startswith("dmd") else 1))
+                times[k] += _timer(f, 5 if k.startswith("dmd") else 1)
     med = {k: statistics.median(v) for k, v in times.items()}
     return {
         "params": params,
         "median_ms": {k: round(v, 4) for k, v in med.items()},
         "p90_ms": {k: round(sorted(v)[int(0.9 * (len(v) - 1))], 4) for k, v in times.items()},
+        "p10_ms": {k: round(sorted(v)[int(0.1 * (len(v) - 1))], 4) for k, v in times.items()},
         "hkffn_overhead_ratio": round(med["koopmanflow_nfe1"] / med["no_hkffn_nfe1"], 3),
         "speedup_vs_fm10": round(med["fm_nfe10"] / med["koopmanflow_nfe1"], 3),
         "dmd_gram_speedup": round(med["dmd_naive"] / med["dmd_gram"], 3),

@@ -52,23 +52,26 @@ def test_no_expert_yet_for_hammer_and_pen(env_id):
         env.close()
 
 
-def test_door_expert_turns_the_latch_and_moves_the_door():
-    # The expert does not reach the 80% success target yet (see envs/adroit_experts.py); what it
-    # does reliably is asserted here: grip the lever, turn the latch past the unlock angle, pull.
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_door_expert_opens_the_door(seed):
+    # bench/adroit_door_expert.py measures the rate (results/adroit_door_expert.json); these seeds
+    # succeed there, so a failure here means the expert (or the env under it) changed.
     env = make_env("adroit-door")
     try:
-        expert = make_expert("adroit-door", env, seed=0)
-        obs, _ = env.reset(seed=0)
+        expert = make_expert("adroit-door", env, seed=seed)
+        obs, _ = env.reset(seed=seed)
         expert.reset()
-        events, done = [], False
+        events, done, steps = [], False, 0
         while not done:
             action = expert.act(obs)
             assert env.action_space.contains(action)
             obs, _, term, trunc, info = env.step(action)
             events += info["events"]
+            steps += 1
             done = term or trunc
-        assert expert._latch() > 1.1  # unlocked (the bolt clears the frame near 1.1 rad)
-        assert expert._hinge() > 0.3  # and the door swung open part of the way
-        assert "contact" in events
+        assert info["success"] and term, f"seed {seed}: door at {expert._hinge():.2f} rad, phase {expert.phase}"
+        assert expert._hinge() >= 1.35 and steps < env.unwrapped.max_episode_steps
+        assert expert._latch() > 1.1  # the latch was turned past the unlock angle on the way
+        assert "contact" in events and "grasp" in events  # the lever was gripped
     finally:
         env.close()
