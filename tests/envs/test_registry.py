@@ -1,11 +1,9 @@
 """The env registry: ids, cheap import, clear errors, and Gymnasium's env checker on real envs.
 
-check_env runs on a representative subset (all Adroit ids, four MetaWorld ids of different
-kinds, and the dexart ids when their module imports): building all 50 MetaWorld envs three
-times each would take minutes, so ``python bench/envs.py --smoke-metaworld`` builds and steps
-every one of them instead.
+check_env runs on every registered id: the dexart and Adroit ids and four MetaWorld ids of
+different kinds in their own tests (with the seeding and space checks), and all 50 MetaWorld ids
+once each in ``test_check_env_every_metaworld_id`` (a few minutes on 2 cores).
 """
-import importlib.util
 import os
 import subprocess
 import sys
@@ -22,22 +20,28 @@ from koopmanflow.envs import ENV_IDS, make_env  # noqa: E402
 from koopmanflow.envs.registry import ADROIT_TASKS, DEXART_TASKS, METAWORLD_TASKS  # noqa: E402
 
 
-def _dexart_importable() -> bool:
-    if importlib.util.find_spec("koopmanflow.envs.dexart_env") is None:
-        return False
-    try:
-        importlib.import_module("koopmanflow.envs.dexart_env")
-    except Exception:  # noqa: BLE001 - the other helper's module may be mid-work
-        return False
-    return True
-
-
-DEXART = pytest.mark.skipif(not _dexart_importable(), reason="koopmanflow.envs.dexart_env does not import (yet)")
-
 CHECKED = [
     "metaworld-assembly", "metaworld-button-press", "metaworld-door-open", "metaworld-reach",
     "adroit-door", "adroit-hammer", "adroit-pen",
-] + [pytest.param(f"dexart-{t}", marks=DEXART) for t in DEXART_TASKS]
+] + [f"dexart-{t}" for t in DEXART_TASKS]
+
+
+@pytest.mark.slow
+def test_check_env_every_metaworld_id():
+    import warnings
+
+    failed = {}
+    for task in METAWORLD_TASKS:
+        env = make_env(f"metaworld-{task}")
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # Box bounds of -inf in MetaWorld's state: expected
+                check_env(env.unwrapped, skip_render_check=True)
+        except Exception as e:  # noqa: BLE001 - collect every failing id, then report them all
+            failed[task] = repr(e)[:200]
+        finally:
+            env.close()
+    assert not failed, failed
 
 
 def test_ids_cover_the_three_suites():
