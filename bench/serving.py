@@ -9,12 +9,15 @@ Two processes on loopback, one Zenoh session each, the same transport settings f
   zero:     the same through a policy with an instant infer (our code's cost without the model's idle gap);
   gap:      the bare queryable after sleeping the model's median time, minus that sleep (the floor for a
             request with a model-long gap: threads that slept get woken on a shared CPU);
-  batching: 16 threads (one PolicyClient / querier each) for a fixed time, batching on vs off.
+  batching: 16 threads (one PolicyClient / querier each) for a fixed time, batching on vs off;
+  rerun:    the act round trip to a replica that logs every chunk to Rerun (ServerTelemetry saving to
+            a file in a temp dir) against the same requests to one that does not, in alternating
+            phases of 50 (rerun_overhead_ratio = p50 on / p50 off).
 
     python bench/serving.py [--n 2000] [--low-latency] [--out results/bench_serving.json]
 
 Writes results/bench_serving.json (overhead_p50_ms, overhead_p99_ms, raw_zenoh_p50_ms,
-batching_speedup_16, and the details).
+batching_speedup_16, rerun_overhead_ratio, and the details).
 """
 
 from __future__ import annotations
@@ -37,7 +40,9 @@ import numpy as np
 S, P, A = 33, 512, 26  # state dim, points, action dim (the scale of the issue's measurements)
 RAW_KEY = "bench/raw"
 GAP_KEY = "bench/raw_gap"
-TARGETS = {"overhead_p50_ms": 0.35, "overhead_p50_over_raw": 1.3, "overhead_p99_ms": 1.0, "batching_speedup_16": 3.0}
+TARGETS = {"overhead_p50_ms": 0.35, "overhead_p50_over_raw": 1.3, "overhead_p99_ms": 1.0, "batching_speedup_16": 3.0,
+           "rerun_overhead_ratio": 1.10}
+RERUN_RECORDING = "bench-serving"
 
 
 def obs_spec() -> dict:
@@ -116,11 +121,16 @@ def run_server(args) -> None:
     on = PolicyServer(policy, session, ServerConfig(name="bench-b16", max_batch=16)).start()
     off = PolicyServer(policy, session, ServerConfig(name="bench-b1", max_batch=1)).start()
     zero = PolicyServer(ZeroPolicy(md), session, ServerConfig(name="bench-zero", max_batch=16)).start()
+    from koopmanflow.server.telemetry import ServerTelemetry
+    tel = ServerTelemetry(f"save:{args.rerun_dir}/bench.rrd", md)
+    logged = PolicyServer(policy, session, ServerConfig(name="bench-rr", max_batch=16), telemetry=tel).start()
     print(f"READY {md.num_params} {md.horizon} {len(reply)}", flush=True)
     stop.wait()
     on.stop()
     off.stop()
     zero.stop()
+    logged.stop()
+    print("RERUN " + json.dumps(tel.close()), flush=True)
     raw.undeclare()
     raw_gap.undeclare()
     session.close()
@@ -195,7 +205,7 @@ def run_client(args) -> dict:
                                   name="bench", seed=0)
     ep = free_endpoint()
     cmd = [sys.executable, __file__, "--role", "server", "--ckpt", str(ckpt), "--listen", ep,
-           "--threads", str(args.threads)] + (["--low-latency"] if args.low_latency else [])
+           "--threads", str(args.threads), "--rerun-dir", str(tmp)] + (["--low-latency"] if args.low_latency else [])
     server = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         line = server.stdout.readline()
@@ -213,12 +223,15 @@ def run_client(args) -> dict:
         gap_q = session.declare_querier(GAP_KEY, timeout=10.0)
         gap_floor = []
         zclient = PolicyClient.connect("kf/bench-zero", session=session, timeout=10.0)
-        raw, rtt, infer, overhead, zero = [], [], [], [], []
-        for _ in range(200):  # warm-up of every path
+        rclient = PolicyClient.connect("kf/bench-rr", session=session, timeout=10.0)
+        raw, rtt, infer, overhead, zero, rtt_rr = [], [], [], [], [], []
+        for i in range(200):  # warm-up of every path
             for r in raw_q.get(payload=raw_payload):
                 r.ok.payload.to_bytes()
             client.act(obs)
             zclient.act(obs)
+            rclient.act(obs, step=i, recording=RERUN_RECORDING)
+        rr_step = 200
         rounds = 10
         per = max(1, args.n // rounds)
         for _ in range(rounds):
@@ -241,17 +254,33 @@ def run_client(args) -> dict:
                     r.ok.payload.to_bytes()
                     waited = float(r.ok.attachment.to_bytes())
                 gap_floor.append((time.perf_counter() - t) * 1e3 - waited)
+        # Rerun on vs off: alternating phases of 50 requests to the replica that logs every chunk and to
+        # the one that does not (same process, same model), each phase after the same pause, so the
+        # logger's burst (every 0.1 s) of an "on" phase lands before the next "off" phase starts
+        rtt_off = []
+        for _ in range(max(1, args.n // 50)):
+            time.sleep(0.15)
+            rtt_off += [client.act(obs, step=i).rtt_ms for i in range(50)]
+            time.sleep(0.15)
+            for _ in range(50):
+                rtt_rr.append(rclient.act(obs, step=rr_step, recording=RERUN_RECORDING).rtt_ms)
+                rr_step += 1
         client.close()
         zclient.close()
+        rclient.close()
         thr_on, b_on = throughput(session, "kf/bench-b16", obs, args.seconds)
         thr_off, b_off = throughput(session, "kf/bench-b1", obs, args.seconds)
         session.close()
     finally:
         server.send_signal(signal.SIGTERM)
         try:
-            server.wait(20)
+            rest, _ = server.communicate(timeout=30)
         except subprocess.TimeoutExpired:
             server.kill()
+            rest = ""
+    rerun_info = next((json.loads(ln[6:]) for ln in (rest or "").splitlines() if ln.startswith("RERUN ")), {})
+    for f in tmp.glob("bench*.rrd"):  # the recording only had to be written
+        f.unlink()
     codec = measure_codec(obs, md)
     res = {
         "overhead_p50_ms": pct(overhead, 50), "overhead_p90_ms": pct(overhead, 90), "overhead_p99_ms": pct(overhead, 99),
@@ -262,6 +291,11 @@ def run_client(args) -> dict:
         "batching_speedup_16": thr_on / thr_off, "throughput_batching_on_rps": thr_on,
         "throughput_batching_off_rps": thr_off, "mean_batch_on": float(np.mean(b_on)),
         "mean_batch_off": float(np.mean(b_off)), "requests_per_path": len(raw), "codec": codec,
+        "rerun_on_rtt_p50_ms": pct(rtt_rr, 50), "rerun_on_rtt_p99_ms": pct(rtt_rr, 99),
+        "rerun_off_rtt_p50_ms": pct(rtt_off, 50), "rerun_off_rtt_p99_ms": pct(rtt_off, 99),
+        "rerun_overhead_ratio": pct(rtt_rr, 50) / pct(rtt_off, 50),
+        "rerun": {"mode": "save (a file in a temp dir)", "chunks_logged": rerun_info.get("logged"),
+                  "dropped": rerun_info.get("dropped"), "errors": rerun_info.get("errors")},
         "setup": {"model_config": args.config, "num_params": num_params, "horizon": horizon, "action_dim": A,
                   "obs": {"agent_pos": [md.n_obs_steps, S], "point_cloud": [md.n_obs_steps, P, 3]},
                   "request_bytes": len(raw_payload), "reply_bytes": reply_bytes, "low_latency": args.low_latency,
@@ -289,6 +323,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_serving.json"))
     ap.add_argument("--ckpt")
     ap.add_argument("--listen")
+    ap.add_argument("--rerun-dir")
     args = ap.parse_args(argv)
     if args.role == "server":
         run_server(args)
@@ -298,7 +333,7 @@ def main(argv=None) -> int:
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     for k in ("raw_zenoh_p50_ms", "raw_zenoh_after_gap_p50_ms", "overhead_zero_model_p50_ms", "overhead_p50_ms",
               "overhead_p99_ms", "overhead_p50_over_raw", "overhead_p50_over_raw_after_gap", "infer_p50_ms",
-              "batching_speedup_16"):
+              "batching_speedup_16", "rerun_off_rtt_p50_ms", "rerun_on_rtt_p50_ms", "rerun_overhead_ratio"):
         print(f"{k:34s} {res[k]:.3f}")
     print("targets:", {k: v["met"] for k, v in res["targets"].items()})
     print(f"wrote {args.out}")

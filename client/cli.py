@@ -1,6 +1,7 @@
 """`kf-client`: run episodes of an env against a served policy and print a summary.
 
     kf-client --env dexart-bucket --episodes 10 [--connect tcp/HOST:7447] [--key kf/bucket] [--json out.json]
+              [--rerun off|spawn|serve[:PORT]|connect[:URL]|save:PATH.rrd]
 
 A thin layer over :func:`run_client`, which tests call directly.
 """
@@ -46,6 +47,9 @@ class ClientArgs:
     low_latency: bool = False
     stop_on_success: bool = False
     progress: bool = True
+    image: bool = False  # ask the env for camera images too (logged to Rerun; a policy may ignore them)
+    rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (client/telemetry.py)
+    rerun_web_port: int = 9090
 
     def __post_init__(self):
         if self.episodes < 1:
@@ -54,7 +58,7 @@ class ClientArgs:
             raise ValueError(f"--instances must be 'seen' or 'unseen', got {self.instances!r}")
 
 
-def make_env(env_id: str, instances: str | None = None, render: bool = False):
+def make_env(env_id: str, instances: str | None = None, render: bool = False, image: bool = False):
     """Build an env from koopmanflow.envs (imported only here: the base install has no MuJoCo)."""
     try:
         from koopmanflow.envs import make_env as _make
@@ -65,6 +69,8 @@ def make_env(env_id: str, instances: str | None = None, render: bool = False):
         kw["instances"] = instances
     if render:
         kw["render_mode"] = "rgb_array"
+    if image:
+        kw["image"] = True
     return _make(env_id, **kw)
 
 
@@ -84,23 +90,37 @@ def run_client(args: ClientArgs) -> dict:
     from .policy_client import PolicyClient
     from .runner import run_episodes
 
+    from .telemetry import parse_rerun_mode
+
     settings = TransportSettings(mode=args.mode, connect=list(args.connect), listen=[],
                                  config_file=args.zenoh_config, low_latency=args.low_latency)
-    env = make_env(args.env, args.instances, render=bool(args.video))
+    rerun = parse_rerun_mode(args.rerun)
+    env = make_env(args.env, args.instances, render=bool(args.video), image=args.image)
+    telemetry = None
     try:
         with PolicyClient.connect(args.key, settings=settings, prefix=args.prefix, timeout=args.timeout,
                                   retries=args.retries, connect_timeout=args.connect_timeout) as client:
             md = client.metadata
             print(f"kf-client: {args.env} -> {client.keys.base} ({md.name}, replicas {client.live_replicas()}, "
                   f"T={md.horizon}, n_action_steps={md.n_action_steps}, n_obs_steps={md.n_obs_steps})", flush=True)
+            if rerun.on:  # rerun is imported only here
+                from .telemetry import ClientTelemetry
+                telemetry = ClientTelemetry(rerun, name=f"{args.env} with {md.name}", web_port=args.rerun_web_port)
+                print(f"kf-client: rerun {rerun}: recording {telemetry.recording_id}, {telemetry.where}", flush=True)
             summary = run_episodes(env, client, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,
                                    prefetch=args.prefetch, timeout=args.timeout, nfe=args.nfe,
                                    stop_on_success=args.stop_on_success, video_dir=args.video, env_id=args.env,
-                                   progress=args.progress)
+                                   progress=args.progress, telemetry=telemetry)
             out = summary.to_dict()
             out["client"] = dict(client.counters)
     finally:
         env.close()
+        if telemetry is not None:
+            t = telemetry.close()
+    if telemetry is not None:
+        out["rerun"] = t
+        print(f"kf-client: rerun: recording {t['recording']}, {t['logged']} records, dropped {t['dropped']}",
+              flush=True)
     out = _finite(out)
     print(summary.to_text(), flush=True)
     if args.json:
@@ -139,6 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--stop-on-success", action="store_true",
                     help="end an episode at the first step reporting success (default: run it out; success is judged at its last step)")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--rerun", default="off", metavar="MODE",
+                    help="log camera, point cloud, state, actions, events to Rerun, in the recording the server "
+                         "logs this session's chunks into: off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd")
+    ap.add_argument("--rerun-web-port", type=int, default=9090, help="web viewer port of --rerun serve")
+    ap.add_argument("--image", action="store_true", help="ask the env for 84x84 camera images as well (for "
+                    "policies that take them, and for the Rerun camera view)")
     return ap
 
 
@@ -150,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
                           key=a.key, prefix=a.prefix, seed=a.seed, nfe=a.nfe, instances=a.instances, json=a.json,
                           video=a.video, timeout=a.timeout, retries=a.retries, prefetch=a.prefetch,
                           max_steps=a.max_steps, connect_timeout=a.connect_timeout, zenoh_config=a.zenoh_config,
-                          low_latency=a.low_latency, stop_on_success=a.stop_on_success, progress=not a.no_progress)
+                          low_latency=a.low_latency, stop_on_success=a.stop_on_success, progress=not a.no_progress,
+                          rerun=a.rerun, rerun_web_port=a.rerun_web_port, image=a.image)
         run_client(args)
     except (ValueError, HandshakeError, SpecMismatch, PolicyError, PolicyTimeout, RuntimeError) as e:
         print(f"kf-client: error: {e}", file=sys.stderr)

@@ -202,8 +202,12 @@ class PolicyClient:
 
     # ------------------------------------------------------------------ act
     def act(self, obs: Mapping[str, np.ndarray], *, episode: int | str | None = None, step: int = 0,
-            nfe: int | None = None, seed: int | None = None, recording: str | None = None) -> Chunk:
+            nfe: int | None = None, seed: int | None = None, recording: str | None = None,
+            rec_step: int | None = None) -> Chunk:
         """One chunk for stacked observations ``obs[k]: (n_obs_steps, *shape)``.
+
+        recording / rec_step: the Rerun recording id the server logs this chunk into, and the
+        observation's step on that recording's timeline (default ``step``).
 
         Raises PolicyTimeout when no live replica answers within ``timeout`` after ``retries``
         retries, PolicyError when the server refuses the request (bad_shape, non_finite, ...).
@@ -212,7 +216,7 @@ class PolicyClient:
             rid = next(self._ids)
             self.counters["requests"] += 1
         payload = encode(ActRequest(id=rid, obs=dict(obs), episode=episode, step=step, nfe=nfe, seed=seed,
-                                    recording=recording))
+                                    recording=recording, rec_step=rec_step))
         avoid: set[str] = set()
         failovers = 0
         last = "no live replica"

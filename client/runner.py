@@ -89,10 +89,13 @@ def _save_gif(frames: list[np.ndarray], path: Path, fps: int = 20) -> str | None
 def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, max_steps: int | None = None,
                  prefetch: int = 0, timeout: float = 1.0, nfe: int | None = None, stop_on_success: bool = False,
                  video_dir: str | Path | None = None, env_id: str = "", progress: bool = False,
-                 recording: str | None = None) -> RunSummary:
-    """Run ``episodes`` episodes (seeds seed, seed+1, ...) and summarise them."""
+                 recording: str | None = None, telemetry=None) -> RunSummary:
+    """Run ``episodes`` episodes (seeds seed, seed+1, ...) and summarise them.
+
+    telemetry: an optional ClientTelemetry (client/telemetry.py) that logs every step to Rerun.
+    """
     penv = env if isinstance(env, PolicyEnv) else PolicyEnv(env, source, prefetch=prefetch, timeout=timeout, nfe=nfe,
-                                                            recording=recording)
+                                                            recording=recording, telemetry=telemetry)
     cap = max_steps or 100_000  # envs truncate themselves at their horizon; this is only a safety net
     ex = penv.executor
     results: list[EpisodeResult] = []

@@ -84,11 +84,13 @@ class ActRequest:
     nfe: int | None = None
     seed: int | None = None
     recording: str | None = None
+    rec_step: int | None = None  # the observation's step on the recording's `step` timeline (nil: `step`)
 
     def to_wire(self) -> dict:
         return {
             "v": PROTOCOL_VERSION, "type": "act", "id": self.id, "episode": self.episode, "step": self.step,
             "obs": self.obs, "nfe": self.nfe, "seed": self.seed, "recording": self.recording,
+            "rec_step": self.rec_step,
         }
 
     @classmethod
@@ -114,7 +116,7 @@ class ActRequest:
         return cls(
             id=rid, obs=obs, episode=episode, step=0 if step is None else step,
             nfe=_opt_int(msg, "nfe", 1, MAX_NFE, rid), seed=_opt_int(msg, "seed", 0, _INT64_MAX, rid),
-            recording=_opt_str(msg, "recording", rid),
+            recording=_opt_str(msg, "recording", rid), rec_step=_opt_int(msg, "rec_step", 0, _INT64_MAX, rid),
         )
 
 

@@ -61,8 +61,12 @@ class PolicyServer:
     token and the act queryable first, then answers every request already queued, then returns.
     """
 
-    def __init__(self, policy: Policy, session: zenoh.Session, config: ServerConfig | None = None):
+    def __init__(self, policy: Policy, session: zenoh.Session, config: ServerConfig | None = None, *,
+                 telemetry=None):
+        """``telemetry``: an optional ServerTelemetry (server/telemetry.py) told about every served chunk
+        after its reply went out (it only queues; the logging runs on its own thread)."""
         self.policy = policy
+        self.telemetry = telemetry
         self.session = session
         self.config = config or ServerConfig()
         self.meta_policy = policy.metadata
@@ -224,6 +228,7 @@ class PolicyServer:
             return
         infer_ms = (t1 - t0) * 1e3
         self.stats.batch(n, infer_ms)
+        served = []
         for i, (q, t_arr, req, _) in enumerate(items):
             queue_ms = (t_start - t_arr) * 1e3
             total_ms = (time.perf_counter() - t_arr) * 1e3
@@ -237,6 +242,11 @@ class PolicyServer:
                 log.debug("reply to %s failed: %s", req.id, e)
             finally:
                 q.drop()
+            served.append((req, queue_ms, total_ms))
+        if self.telemetry is not None:  # after every reply of the batch went out: queue puts only
+            for i, (req, queue_ms, total_ms) in enumerate(served):
+                self.telemetry.chunk(req.recording, self.replica, req.step if req.rec_step is None else req.rec_step,
+                                     e_inv[i], e_var[i], nfe, n, queue_ms, infer_ms, total_ms)
 
     def _refuse(self, q: zenoh.Query, code: str, message: str, request_id=None) -> None:
         self.stats.error(code)

@@ -1,6 +1,6 @@
 """`kf-serve`: load a checkpoint, warm it up and serve it over Zenoh until SIGINT / SIGTERM.
 
-    kf-serve --ckpt ckpts/bucket [--name bucket] [--listen tcp/0.0.0.0:7447] [--max-batch 16]
+    kf-serve --ckpt ckpts/bucket [--name bucket] [--listen tcp/0.0.0.0:7447] [--max-batch 16] [--rerun MODE]
 
 A thin layer over :func:`serve`, which tests call directly.
 """
@@ -37,6 +37,8 @@ class ServeArgs:
     low_latency: bool = False
     replica: str | None = None
     threads: int | None = None
+    rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (client/telemetry.py)
+    rerun_web_port: int = 9090
 
     def transport(self) -> TransportSettings:
         listen = list(self.listen)
@@ -50,18 +52,30 @@ class ServeArgs:
 def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
     """Serve until ``stop`` is set; returns the final stats. ``on_ready(server)`` runs once serving."""
     from koopmanflow.client.session import open_session
+    from koopmanflow.client.telemetry import parse_rerun_mode
 
     from .local_policy import LocalPolicy
     from .policy_server import PolicyServer, ServerConfig
 
     settings = args.transport()  # validate flags before the (slow) model load
+    rerun = parse_rerun_mode(args.rerun)
     policy = LocalPolicy.load(args.ckpt, device=args.device, nfe=args.nfe, name=args.name, threads=args.threads)
     policy.warmup()
-    session = open_session(settings)
+    telemetry = None
+    if rerun.on:
+        from .telemetry import ServerTelemetry
+        telemetry = ServerTelemetry(rerun, policy.metadata, web_port=args.rerun_web_port)
+        print(f"kf-serve: rerun {rerun}: {telemetry.where}", flush=True)
+    try:
+        session = open_session(settings)
+    except BaseException:
+        if telemetry is not None:
+            telemetry.close()
+        raise
     try:
         server = PolicyServer(policy, session, ServerConfig(prefix=args.prefix, name=args.name,
                                                             replica=args.replica, max_batch=args.max_batch,
-                                                            max_queue=args.max_queue))
+                                                            max_queue=args.max_queue), telemetry=telemetry)
         with server:
             md = policy.metadata
             where = ", ".join(settings.listen or []) or "zenoh default"
@@ -76,6 +90,11 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
         final = server.stats.snapshot()
     finally:
         session.close()
+        if telemetry is not None:
+            t = telemetry.close()
+            files = f" into {', '.join(t['files'])}" if t["files"] else ""
+            print(f"kf-serve: rerun: {t['logged']} chunks in {t['recordings']} recording(s){files}; "
+                  f"dropped {t['dropped']}", flush=True)
     print(f"kf-serve: stopped after {final['received']} requests ({final['ok']} answered, "
           f"{sum(final['errors'].values())} refused)", flush=True)
     return final
@@ -101,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
     ap.add_argument("--replica", default=None, help="replica id (default: random)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    ap.add_argument("--rerun", default="off", metavar="MODE",
+                    help="log every chunk's v_inv / v_var energies to Rerun, one recording per client: off | spawn | "
+                         "serve[:PORT] (gRPC proxy + web viewer on 127.0.0.1) | connect[:URL] | save:PATH.rrd "
+                         "(one file per recording: PATH.<recording>.rrd)")
+    ap.add_argument("--rerun-web-port", type=int, default=9090, help="web viewer port of --rerun serve")
     return ap
 
 
@@ -110,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ServeArgs(ckpt=a.ckpt, name=a.name, prefix=a.prefix, listen=a.listen or [], connect=a.connect or [],
                      mode=a.mode, device=a.device, nfe=a.nfe, max_batch=a.max_batch, max_queue=a.max_queue,
                      zenoh_config=a.zenoh_config, low_latency=a.low_latency, replica=a.replica,
-                     threads=a.threads)
+                     threads=a.threads, rerun=a.rerun, rerun_web_port=a.rerun_web_port)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
