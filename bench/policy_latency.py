@@ -2,8 +2,8 @@
 
     python bench/policy_latency.py [--configs small paper] [--reps 30] [--threads 2]
 
-Per config, in one run (round-robin: one call of each variant per round, medians, so machine noise
-hits every variant alike):
+Per config, in one run (round-robin over the variants, medians, so machine noise hits every variant
+alike; in each round a variant gets one untimed call, then timed ones, so it runs warm as a server would):
   koopmanflow NFE 1, the same backbone without HKFFN (cfm) at NFE 1, fm at NFE 10;
   localized DMD over the chunk in the push-through Gram form vs. the naive d x d closed form.
 Writes results/bench_policy.json with hkffn_overhead_ratio, speedup_vs_fm10, dmd_gram_speedup per config.
@@ -73,9 +73,10 @@ def bench_config(name: str, reps: int) -> dict:
             for _ in range(3):
                 f()
         times = {k: [] for k in fns}
-        for _ in range(reps):  # round-robin, one call of each variant per round: machine drift hits all alike
-            for k, f in fns.items():
-                times[k] += _timer(f, 5 if k.startswith("dmd") else 1)
+        for _ in range(reps):  # round-robin over variants so machine drift hits all alike; within a round,
+            for k, f in fns.items():  # one untimed call first, so each is timed warm, as a server runs it
+                f()
+                times[k] += _timer(f, 10 if k.startswith("dmd") else 3)
     med = {k: statistics.median(v) for k, v in times.items()}
     return {
         "params": params,

@@ -25,7 +25,7 @@ class PointCloudEncoder(nn.Module):
         super().__init__()
         layers, i = [], 3
         for h in hidden:
-            layers += [nn.Linear(i, h), nn.LayerNorm(h), nn.ReLU()]
+            layers += [nn.Linear(i, h), nn.LayerNorm(h), nn.ReLU(inplace=True)]
             i = h
         self.mlp = nn.Sequential(*layers)
         self.global_proj = nn.Sequential(nn.Linear(i, out_dim), nn.LayerNorm(out_dim))
@@ -35,7 +35,7 @@ class PointCloudEncoder(nn.Module):
     def forward(self, pc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # pc: (B, S, N, 3) -> global (B, S, out), tokens (B, S * K, out)
         f = self.mlp(pc)
-        g = self.global_proj(f.max(dim=2).values)
+        g = self.global_proj(f.amax(dim=2))
         N = pc.shape[2]
         K = min(self.num_tokens, N)
         idx = torch.linspace(0, N - 1, K, device=pc.device).round().long()

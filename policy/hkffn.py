@@ -79,7 +79,7 @@ class FourierFilter(nn.Module):
         self.register_buffer("count", torch.zeros((), dtype=torch.long))
         self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T))
         self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
-        self._P: tuple | None = None
+        self._P: dict = {}
 
     def freeze(self) -> None:
         self.frozen.fill_(True)
@@ -95,14 +95,18 @@ class FourierFilter(nn.Module):
 
     def projector(self, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
         """P (T x T) with X_inv = P h along tau: P = IRFFT(mask * RFFT(I)). The filter is linear, so one
-        small matmul replaces rfft -> mask -> irfft on the hot path. Cached per mask."""
-        key = (tuple(bool(b) for b in self.mask.tolist()), dtype, str(device or self.mask.device))
-        if self._P is None or self._P[0] != key:
+        small matmul replaces rfft -> mask -> irfft on the hot path. Cached with the mask it was made
+        from, so any change of the mask (training, load_state_dict, an EMA copy) rebuilds it."""
+        device = device or self.mask.device
+        hit = self._P.get((dtype, device))
+        if hit is not None and torch.equal(hit[0], self.mask):
+            return hit[1]
+        with torch.inference_mode(False):  # normal tensors: the cache also serves training
             eye = torch.eye(self.T, dtype=torch.float64)
             spec = torch.fft.rfft(eye, dim=0) * self.mask.cpu().view(-1, 1)
-            P = torch.fft.irfft(spec, n=self.T, dim=0)
-            self._P = (key, P.to(dtype=dtype, device=device or self.mask.device))
-        return self._P[1]
+            P = torch.fft.irfft(spec, n=self.T, dim=0).to(dtype=dtype, device=device)
+            self._P[(dtype, device)] = (self.mask.clone(), P)
+        return P
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.training and not bool(self.frozen):

@@ -77,3 +77,13 @@ def test_hkffn_returns_two_fields_summing_to_v():
     # K_inv starts orthogonal
     K = hk.inv.K_inv.detach()
     assert torch.allclose(K @ K.T, torch.eye(16), atol=1e-5)
+
+
+def test_projector_follows_any_change_of_the_mask():
+    f = FourierFilter(8, alpha=0.5).eval()
+    h = torch.randn(2, 8, 3, dtype=torch.float64)
+    for mask in ([True, False, False, False, False], [True, True, False, True, False]):
+        f.mask.copy_(torch.tensor(mask))  # as an EMA copy or a load would
+        spec = torch.fft.rfft(h, dim=1) * torch.tensor(mask, dtype=torch.float64).view(1, -1, 1)
+        ref = torch.fft.irfft(spec, n=8, dim=1)
+        assert torch.allclose(f(h)[0], ref, atol=1e-12)

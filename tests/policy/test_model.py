@@ -83,3 +83,15 @@ def test_image_and_lang_inputs():
 def test_unknown_obs_key_is_a_clear_error():
     with pytest.raises(ValueError, match="not supported"):
         KoopmanFlowNet(get_preset("tiny").model, {"depth": {"shape": [4], "dtype": "float32"}}, 2)
+
+
+def test_training_after_inference_mode_sampling():
+    """Caches filled under torch.inference_mode (rope tables, the filter's projector) must serve training too."""
+    p = get_preset("tiny")
+    m = KoopmanFlowNet(p.model, SPEC, 3)
+    obs = _obs(2, 2)
+    with torch.inference_mode():
+        sample(m.eval(), obs, torch.randn(2, 4, 3), nfe=1)
+    m.train()
+    out = m(obs, torch.randn(2, 4, 3), torch.rand(2), torch.rand(2))
+    out.v.sum().backward()
