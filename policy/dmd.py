@@ -19,42 +19,32 @@ from __future__ import annotations
 import torch
 
 
-def _gram_solve(X: torch.Tensor, B: torch.Tensor, lam: float) -> torch.Tensor:
-    """(X^T X + lam I)^-1 B for X (..., d, m), B (..., m, k), in float64."""
+def _pinv_rows(X: torch.Tensor, lam: float, solver: str = "gram") -> torch.Tensor:
+    """A = (X^T X + lam I)^-1 X^T (..., m, d) in float64, so that K_loc = Y A.
+
+    gram: an m x m solve of the Gram system (X^T X + lam I is positive definite, eigenvalues >= lam,
+    so it stays solvable when X is rank-deficient); svd: X = U S V^T, A = V diag(s / (s^2 + lam)) U^T.
+    """
     Xd = X.double()
-    m = Xd.shape[-1]
-    G = Xd.transpose(-1, -2) @ Xd + lam * torch.eye(m, dtype=Xd.dtype, device=Xd.device)
-    # G is symmetric positive definite (eigenvalues >= lam), so Cholesky is safe even when X is rank-deficient.
-    L = torch.linalg.cholesky(G)
-    return torch.cholesky_solve(B.double(), L)
+    if solver == "gram":
+        m = Xd.shape[-1]
+        G = Xd.transpose(-1, -2) @ Xd + lam * torch.eye(m, dtype=Xd.dtype, device=Xd.device)
+        return torch.linalg.solve(G, Xd.transpose(-1, -2))
+    if solver == "svd":
+        U, s, Vh = torch.linalg.svd(Xd, full_matrices=False)
+        return Vh.transpose(-1, -2) @ ((s / (s * s + lam)).unsqueeze(-1) * U.transpose(-1, -2))
+    raise ValueError(f"solver must be 'gram' or 'svd', got {solver!r}")
 
 
 def apply_k_loc(X: torch.Tensor, Y: torch.Tensor, Z: torch.Tensor, lam: float = 1e-3,
                 solver: str = "gram") -> torch.Tensor:
-    """K_loc Z without forming K_loc: Y (X^T X + lam I)^-1 (X^T Z).
-
-    X, Y: (..., d, m); Z: (..., d, k) columns to advance. Returns (..., d, k) in Z's dtype.
-    """
-    if solver == "gram":
-        coef = _gram_solve(X, X.double().transpose(-1, -2) @ Z.double(), lam)  # (..., m, k)
-        out = Y.double() @ coef
-    elif solver == "svd":
-        U, s, Vh = torch.linalg.svd(X.double(), full_matrices=False)  # thin SVD, U (..., d, m)
-        f = s / (s * s + lam)  # Tikhonov filter factors
-        coef = Vh.transpose(-1, -2) @ (f.unsqueeze(-1) * (U.transpose(-1, -2) @ Z.double()))
-        out = Y.double() @ coef
-    else:
-        raise ValueError(f"solver must be 'gram' or 'svd', got {solver!r}")
-    return out.to(Z.dtype)
+    """K_loc Z without forming K_loc: Y ((X^T X + lam I)^-1 X^T Z). X, Y (..., d, m); Z (..., d, k)."""
+    return (Y.double() @ (_pinv_rows(X, lam, solver) @ Z.double())).to(Z.dtype)
 
 
 def k_loc(X: torch.Tensor, Y: torch.Tensor, lam: float = 1e-3, solver: str = "gram") -> torch.Tensor:
     """K_loc (..., d, d) in the push-through (Gram) or SVD form; for tests and analysis."""
-    if solver == "gram":
-        return (Y.double() @ _gram_solve(X, X.double().transpose(-1, -2), lam)).to(X.dtype)
-    d = X.shape[-2]
-    eye = torch.eye(d, dtype=torch.float64, device=X.device).expand(*X.shape[:-2], d, d)
-    return apply_k_loc(X, Y, eye.to(X.dtype), lam, solver="svd")
+    return (Y.double() @ _pinv_rows(X, lam, solver)).to(X.dtype)
 
 
 def k_loc_naive(X: torch.Tensor, Y: torch.Tensor, lam: float = 1e-3) -> torch.Tensor:
@@ -70,19 +60,6 @@ def window_starts(T: int, tau_w: int) -> torch.Tensor:
     w = min(tau_w, T)
     tau = torch.arange(T)
     return (tau - w // 2).clamp(0, T - w)
-
-
-def _pinv_rows(X: torch.Tensor, lam: float, solver: str) -> torch.Tensor:
-    """A = (X^T X + lam I)^-1 X^T (..., m, d) in float64, so that K_loc = Y A."""
-    Xd = X.double()
-    if solver == "gram":
-        m = Xd.shape[-1]
-        G = Xd.transpose(-1, -2) @ Xd + lam * torch.eye(m, dtype=Xd.dtype, device=Xd.device)
-        return torch.linalg.solve(G, Xd.transpose(-1, -2))
-    if solver == "svd":
-        U, s, Vh = torch.linalg.svd(Xd, full_matrices=False)
-        return Vh.transpose(-1, -2) @ ((s / (s * s + lam)).unsqueeze(-1) * U.transpose(-1, -2))
-    raise ValueError(f"solver must be 'gram' or 'svd', got {solver!r}")
 
 
 def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = "gram") -> torch.Tensor:
