@@ -116,7 +116,15 @@ class FourierFilter(nn.Module):
 
 
 def _mlp(i: int, hidden: int, o: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(i, hidden), nn.GELU(), nn.Linear(hidden, o))
+    """Encoder / decoder MLP of a Koopman branch. Xavier init (ours): with PyTorch's default init the
+    stack E -> K -> D shrank the signal ~100x in variance, and the HKFFN learned 10x slower than an
+    MLP readout on the dexart demos (fm loss 0.90 vs 0.10 after 150 steps)."""
+    net = nn.Sequential(nn.Linear(i, hidden), nn.GELU(), nn.Linear(hidden, o))
+    for m in net:
+        if isinstance(m, nn.Linear):
+            nn.init.xavier_uniform_(m.weight)
+            nn.init.zeros_(m.bias)
+    return net
 
 
 class InvariantBranch(nn.Module):
