@@ -236,6 +236,10 @@ class MetaWorldEnv(gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self._mw.np_random = self.np_random  # MetaWorld draws the layout from our generator
+        # State of the last episode (solver warm start, contacts) leaked into MetaWorld's settling
+        # steps and made the same seed give point clouds ~1e-5 apart (check_env caught it on
+        # metaworld-push): start every reset from MuJoCo's clean initial data.
+        mujoco.mj_resetData(self._mw.model, self._mw.data)
         obs, _ = self._mw.reset()
         self.mw_obs = np.asarray(obs, dtype=np.float64).copy()
         self._t = 0
