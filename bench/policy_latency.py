@@ -61,10 +61,13 @@ def bench_config(name: str, reps: int) -> dict:
     def dmd_gram():  # what the model runs: push-through form, one m x m solve per window
         return localized_dmd(Z, w, p.model.dmd_lambda)
 
-    def dmd_naive():  # Eq. 4 verbatim: a d x d solve per window, then K_loc Z_tau
-        win = Z.double().unfold(1, w, 1)
+    def dmd_naive():  # Eq. 4 verbatim: a d x d solve per window, then the one-step readout K_loc Z_{tau-1}
+        Zd = Z.double()
+        win = Zd.unfold(1, w, 1)
         K = k_loc_naive(win[..., :-1], win[..., 1:], p.model.dmd_lambda)  # (1, n_win, d, d)
-        return (K[:, st] @ Z.double().unsqueeze(-1)).squeeze(-1)
+        prev = torch.cat([Zd[:, :1], Zd[:, :-1]], dim=1)
+        out = (K[:, st] @ prev.unsqueeze(-1)).squeeze(-1)
+        return torch.cat([Zd[:, :1], out[:, 1:]], dim=1)
 
     assert torch.allclose(dmd_gram().double(), dmd_naive(), rtol=1e-3, atol=1e-4)
     fns["dmd_gram"], fns["dmd_naive"] = dmd_gram, dmd_naive

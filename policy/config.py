@@ -66,6 +66,8 @@ class ModelConfig:
     """Tikhonov damping lambda of K_loc (paper B.1: 1e-3)."""
     dmd_solver: str = "gram"
     """gram: K_loc = Y (X^T X + lambda I)^-1 X^T | svd: thin SVD with filter factors s/(s^2+lambda)."""
+    dmd_step: str = "onestep"
+    """onestep: h_var[tau] from K_loc Z_{tau-1} (DMD one-step reconstruction) | advance: K_loc Z_tau (see dmd.localized_dmd)."""
     tau_w: int = 0
     """DMD window length; 0 means the paper's max(4, T // 4)."""
     koopman_recon: bool = False
@@ -78,6 +80,8 @@ class ModelConfig:
             raise ConfigError(f"hkffn_blocks must be 'last' or 'all', got {self.hkffn_blocks!r}")
         if self.dmd_solver not in ("gram", "svd"):
             raise ConfigError(f"dmd_solver must be 'gram' or 'svd', got {self.dmd_solver!r}")
+        if self.dmd_step not in ("onestep", "advance"):
+            raise ConfigError(f"dmd_step must be 'onestep' or 'advance', got {self.dmd_step!r}")
         if not 0.0 < self.alpha <= 1.0:
             raise ConfigError(f"alpha must be in (0, 1], got {self.alpha}")
         if self.horizon < 2:
@@ -126,6 +130,9 @@ class TrainConfig:
     use_reg: bool = True
     fm_t_dist: str = "uniform"
     """t for the FM part: uniform (paper Alg. E.1) | beta (ManiFlow: Beta(1, 1.5) * 0.999)."""
+    teacher_dt: str = "zero"
+    """event variable the EMA teacher sees in the CT target and L_decoupled / L_reg: same (the student's dt) |
+    zero (the instantaneous flow field, dt = 0; the paper writes v_ema(X_t', t') without dt)."""
     ema_max_decay: float = 0.9999
     ema_power: float = 0.75
     """EMA decay = min(ema_max_decay, 1 - (1 + step)^-ema_power) (ManiFlow's schedule)."""
@@ -142,6 +149,8 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         if not 0.0 <= self.r_ct < 1.0:
             raise ConfigError(f"r_ct must be in [0, 1), got {self.r_ct}")
+        if self.teacher_dt not in ("same", "zero"):
+            raise ConfigError(f"teacher_dt must be 'same' or 'zero', got {self.teacher_dt!r}")
         if self.fm_t_dist not in ("uniform", "beta"):
             raise ConfigError(f"fm_t_dist must be 'uniform' or 'beta', got {self.fm_t_dist!r}")
         if self.batch_size < 2:
@@ -160,14 +169,14 @@ def _preset(name: str) -> Preset:
     if name == "tiny":
         return Preset(
             ModelConfig(d_model=64, n_layers=2, n_heads=4, state_hidden=64, pc_hidden=(16, 32), pc_num_tokens=8,
-                        image_channels=(8, 16, 16), fourier_dim=16, koopman_dim=32, dynamic_dim=32),
+                        image_channels=(8, 16, 16), fourier_dim=16, koopman_dim=64, dynamic_dim=64),
             TrainConfig(batch_size=64, steps=400, lr=2e-3, warmup_steps=20, ckpt_every=200),
         )
     if name == "small":
         return Preset(
             ModelConfig(d_model=128, n_layers=4, n_heads=4, state_hidden=128, pc_hidden=(32, 64), pc_num_tokens=32,
-                        koopman_dim=64, dynamic_dim=128),
-            TrainConfig(batch_size=128, steps=3000, lr=5e-4, warmup_steps=100, ckpt_every=250),
+                        koopman_dim=128, dynamic_dim=128),
+            TrainConfig(batch_size=128, steps=2500, lr=5e-4, warmup_steps=100, ckpt_every=250),
         )
     if name == "small-h16":
         p = _preset("small")

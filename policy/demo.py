@@ -1,4 +1,4 @@
-"""The main job as far as it is built (``make demo``): make a small synthetic demonstration set,
+"""The model alone (``make demo-policy``): make a small synthetic demonstration set,
 train ``tiny`` on it with the fused co-training objective, load the checkpoint as the server would,
 and sample one chunk at NFE 1, printing the v_inv / v_var energies along the chunk.
 

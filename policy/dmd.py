@@ -62,27 +62,45 @@ def window_starts(T: int, tau_w: int) -> torch.Tensor:
     return (tau - w // 2).clamp(0, T - w)
 
 
-def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = "gram") -> torch.Tensor:
-    """Advance every step's latent by its local Koopman operator: out[:, tau] = K_loc(W(tau)) Z_tau.
+def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = "gram",
+                  step: str = "onestep") -> torch.Tensor:
+    """Pass every step's latent through its local Koopman operator K_loc(W(tau)) (Eq. 4).
 
-    Z: (B, T, d) latents Z_tau = E_var(x_var^(tau)). How windows tile T (ours):
+    Z: (B, T, d) latents Z_tau = E_var(x_var^(tau)). Two readouts (ours; the paper writes
+    h_var = D_var(E_var(X_var) K_loc) and is silent on the alignment):
+    - ``onestep`` (default): the DMD one-step reconstruction of the trajectory,
+      out[:, tau] = K_loc(W(tau)) Z_{tau-1} for tau >= 1 and out[:, 0] = Z_0 (the initial condition).
+      The pair (Z_{tau-1}, Z_tau) is a column pair of the window, so out[:, tau] is Z_tau seen
+      through the window's damped linear dynamics: what the window's modes explain of step tau is
+      kept at tau, what they do not (directions with singular values << sqrt(lambda)) is damped.
+    - ``advance``: out[:, tau] = K_loc(W(tau)) Z_tau, the next step predicted from step tau and
+      written back at tau. It moves every step's content one step earlier, so the per-step content a
+      velocity needs at tau (the noise of x_t at tau) must already sit at tau-1 in h_in. We default to
+      onestep for that reason; on the dexart demos at T = 4 both trained to the same loss
+      (results/diag_hkffn_learning.json).
+    How windows tile T (ours):
     - the windows are all tau_w-long runs of consecutive steps (stride 1, T - tau_w + 1 of them);
     - step tau uses the window centred on it, clamped at the ends: start = clip(tau - tau_w // 2, 0, T - tau_w),
-      so every step lies inside the window whose dynamics advance it;
-    - each advanced state K_loc Z_tau is written back at tau (no averaging of overlaps: one window per step);
+      which always holds the pair (tau-1, tau);
+    - each output is written at tau (no averaging of overlaps: one window per step);
     - T < tau_w: one window of all T steps (m = T - 1).
-    K_loc = Y A with A = (X^T X + lambda I)^-1 X^T is applied as Y (A Z_tau): one m x m solve per window,
+    K_loc = Y A with A = (X^T X + lambda I)^-1 X^T is applied as Y (A z): one m x m solve per window,
     nothing d x d.
     """
+    if step not in ("onestep", "advance"):
+        raise ValueError(f"step must be 'onestep' or 'advance', got {step!r}")
     Bsz, T, d = Z.shape
     w = min(tau_w, T)
     win = Z.unfold(1, w, 1)  # (B, n_win, d, w): columns are states
     X, Y = win[..., :-1], win[..., 1:]
     A = _pinv_rows(X, lam, solver)  # (B, n_win, m, d)
     Zd = Z.double()
+    src = Zd if step == "advance" else torch.cat([Zd[:, :1], Zd[:, :-1]], dim=1)  # z fed at each tau
     if win.shape[1] == 1:  # T <= tau_w: every step uses the one window
-        out = Y[:, 0].double() @ (A[:, 0] @ Zd.transpose(1, 2))  # (B, d, T)
-        return out.transpose(1, 2).to(Z.dtype)
-    starts = window_starts(T, w).to(Z.device)
-    c = A[:, starts] @ Zd.unsqueeze(-1)  # (B, T, m, 1)
-    return (Y[:, starts].double() @ c).squeeze(-1).to(Z.dtype)
+        out = (Y[:, 0].double() @ (A[:, 0] @ src.transpose(1, 2))).transpose(1, 2)  # (B, T, d)
+    else:
+        starts = window_starts(T, w).to(Z.device)
+        out = (Y[:, starts].double() @ (A[:, starts] @ src.unsqueeze(-1))).squeeze(-1)
+    if step == "onestep":
+        out = torch.cat([Zd[:, :1], out[:, 1:]], dim=1)
+    return out.to(Z.dtype)

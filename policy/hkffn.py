@@ -16,6 +16,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .dmd import localized_dmd
+from .hkffn_fused import FoldedHKFFN
 
 
 def parseval_weights(T: int) -> torch.Tensor:
@@ -115,16 +116,30 @@ class FourierFilter(nn.Module):
         return x_inv, h - x_inv
 
 
-def _mlp(i: int, hidden: int, o: int) -> nn.Sequential:
-    """Encoder / decoder MLP of a Koopman branch. Xavier init (ours): with PyTorch's default init the
-    stack E -> K -> D shrank the signal ~100x in variance, and the HKFFN learned 10x slower than an
-    MLP readout on the dexart demos (fm loss 0.90 vs 0.10 after 150 steps)."""
-    net = nn.Sequential(nn.Linear(i, hidden), nn.GELU(), nn.Linear(hidden, o))
-    for m in net:
-        if isinstance(m, nn.Linear):
-            nn.init.xavier_uniform_(m.weight)
-            nn.init.zeros_(m.bias)
-    return net
+class Lift(nn.Module):
+    """Encoder / decoder of a Koopman branch: a linear map plus a residual MLP, f(x) = W x + MLP(x).
+
+    Ours (the paper names E and D but not their form). As EDMD dictionaries include the state itself
+    next to nonlinear observables, the linear part carries the state and the MLP adds learned
+    nonlinear observables; the MLP's last layer starts at zero, so a fresh lift is linear (Xavier).
+    Why: with a plain MLP for E and D the readout E -> K -> D -> Proj is five maps deep, and on the
+    dexart-bucket demos the HKFFN learned ~7x slower than an MLP readout (fm loss 0.58 vs 0.10 after
+    150 tiny steps); on fixed backbone features the plain stack needed 3x the steps of a linear
+    readout, this one none (results/diag_hkffn_learning.json).
+    """
+
+    def __init__(self, i: int, hidden: int, o: int):
+        super().__init__()
+        self.lin = nn.Linear(i, o, bias=False)
+        nn.init.orthogonal_(self.lin.weight)
+        self.mlp = nn.Sequential(nn.Linear(i, hidden), nn.GELU(), nn.Linear(hidden, o))
+        nn.init.xavier_uniform_(self.mlp[0].weight)
+        nn.init.zeros_(self.mlp[0].bias)
+        nn.init.zeros_(self.mlp[2].weight)
+        nn.init.zeros_(self.mlp[2].bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.lin(x) + self.mlp(x)
 
 
 class InvariantBranch(nn.Module):
@@ -136,10 +151,10 @@ class InvariantBranch(nn.Module):
 
     def __init__(self, D: int, k: int):
         super().__init__()
-        self.E_inv = _mlp(D, D, k)
+        self.E_inv = Lift(D, D, k)
         self.K_inv = nn.Parameter(torch.empty(k, k))
         nn.init.orthogonal_(self.K_inv)
-        self.D_inv = _mlp(k, D, D)
+        self.D_inv = Lift(k, D, D)
 
     def forward(self, x_inv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         z = self.E_inv(x_inv)
@@ -157,34 +172,39 @@ class InvariantBranch(nn.Module):
 class VariantBranch(nn.Module):
     """h_var = D_var(E_var(X_var) K_loc): localized DMD over sliding windows of tau_w steps (Sec. 3.2, Eq. 4)."""
 
-    def __init__(self, D: int, d: int, tau_w: int, lam: float, solver: str):
+    def __init__(self, D: int, d: int, tau_w: int, lam: float, solver: str, step: str = "onestep"):
         super().__init__()
-        self.E_var = _mlp(D, D, d)
-        self.D_var = _mlp(d, D, D)
-        self.tau_w, self.lam, self.solver = tau_w, lam, solver
+        self.E_var = Lift(D, D, d)
+        self.D_var = Lift(d, D, D)
+        self.tau_w, self.lam, self.solver, self.step = tau_w, lam, solver, step
 
     def forward(self, x_var: torch.Tensor) -> torch.Tensor:
         Z = self.E_var(x_var)  # (B, T, d): Z_tau = E_var(x_var^(tau))
-        return self.D_var(localized_dmd(Z, self.tau_w, self.lam, self.solver))
+        return self.D_var(localized_dmd(Z, self.tau_w, self.lam, self.solver, self.step))
 
 
 class HybridKoopmanFFN(nn.Module):
     """The HKFFN: filter, two Koopman branches, two projections. Returns (v_inv, v_var, aux)."""
 
     def __init__(self, D: int, out_dim: int, T: int, alpha: float, momentum: float, koopman_dim: int,
-                 dynamic_dim: int, tau_w: int, lam: float, solver: str, zero_init: bool = True):
+                 dynamic_dim: int, tau_w: int, lam: float, solver: str, zero_init: bool = True,
+                 dmd_step: str = "onestep"):
         super().__init__()
         self.filter = FourierFilter(T, alpha, momentum)
         self.inv = InvariantBranch(D, koopman_dim)
-        self.var = VariantBranch(D, dynamic_dim, tau_w, lam, solver)
+        self.var = VariantBranch(D, dynamic_dim, tau_w, lam, solver, dmd_step)
         self.Proj_inv = nn.Linear(D, out_dim)
         self.Proj_var = nn.Linear(D, out_dim)
         if zero_init:  # as DiT's final layer: a fresh model predicts v = 0
             for p in (self.Proj_inv, self.Proj_var):
                 nn.init.zeros_(p.weight)
                 nn.init.zeros_(p.bias)
+        self._folded = FoldedHKFFN()
 
     def forward(self, h_in: torch.Tensor, want_recon: bool = False):
+        if not (self.training or want_recon or torch.is_grad_enabled()):  # inference: folded weights
+            v_inv, v_var = self._folded(self, h_in)
+            return v_inv, v_var, {}
         x_inv, x_var = self.filter(h_in)
         h_inv, z = self.inv(x_inv)
         h_var = self.var(x_var)

@@ -101,9 +101,10 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
         x_t2 = interpolate(x0_c, x1_c, t2_ct)
         with torch.no_grad():
             tc, ttok = teacher.encode_obs(_take(obs, slice(0, n_ct)))
-            te2 = teacher.velocity(x_t2, t2_ct, dt_ct, tc, ttok)
+            dt_te = dt_ct if cfg.teacher_dt == "same" else torch.zeros_like(dt_ct)
+            te2 = teacher.velocity(x_t2, t2_ct, dt_te, tc, ttok)
             target = ct_target(xt_c, t_ct, x_t2, t2_ct, te2.v)
-            te1 = teacher.velocity(xt_c, t_ct, dt_ct, tc, ttok) if (model.has_hkffn and cfg.use_decoupled) else None
+            te1 = teacher.velocity(xt_c, t_ct, dt_te, tc, ttok) if (model.has_hkffn and cfg.use_decoupled) else None
         if cfg.use_ct:
             parts["ct"] = F.mse_loss(out.v[:n_ct], target)
         if model.has_hkffn:

@@ -41,7 +41,8 @@ class KoopmanFlowNet(nn.Module):
 
         def hk(out_dim: int, zero_init: bool) -> HybridKoopmanFFN:
             return HybridKoopmanFFN(D, out_dim, T, cfg.alpha, cfg.spectrum_momentum, cfg.koopman_dim,
-                                    cfg.dynamic_dim, cfg.window, cfg.dmd_lambda, cfg.dmd_solver, zero_init)
+                                    cfg.dynamic_dim, cfg.window, cfg.dmd_lambda, cfg.dmd_solver, zero_init,
+                                    cfg.dmd_step)
 
         in_block_hk = cfg.has_hkffn and cfg.hkffn_blocks == "all"
         self.blocks = nn.ModuleList(

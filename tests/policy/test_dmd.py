@@ -1,5 +1,6 @@
 """K_loc (paper Eq. 4) in push-through (Gram) and SVD form against the d x d closed form."""
 
+import pytest
 import torch
 
 from koopmanflow.policy.dmd import apply_k_loc, k_loc, k_loc_naive, localized_dmd, window_starts
@@ -52,12 +53,32 @@ def test_localized_dmd_uses_centred_clamped_windows():
     assert window_starts(3, 4).tolist() == [0, 0, 0]  # T < tau_w: one window of all steps
     g = torch.Generator().manual_seed(3)
     Z = torch.randn(2, 16, 8, generator=g, dtype=torch.float64)
+    adv, one = localized_dmd(Z, 4, 1e-3, step="advance"), localized_dmd(Z, 4, 1e-3)
+    for tau in (1, 9, 15):
+        s = int(window_starts(16, 4)[tau])
+        W = Z[1, s:s + 4].T  # d x tau_w
+        K = k_loc_naive(W[:, :-1], W[:, 1:], 1e-3)
+        assert _rel(adv[1, tau], K @ Z[1, tau]) < 1e-8  # advance: K_loc z_tau written at tau
+        assert _rel(one[1, tau], K @ Z[1, tau - 1]) < 1e-8  # onestep: K_loc z_{tau-1} written at tau
+    assert torch.equal(one[:, 0], Z[:, 0])  # the initial condition passes unchanged
+
+
+def test_localized_dmd_onestep_reconstructs_what_the_window_explains():
+    # d = 8 > m = 3 and well-conditioned windows: K_loc maps each column of X onto the next state,
+    # so the one-step readout gives back the trajectory up to the Tikhonov damping
+    g = torch.Generator().manual_seed(4)
+    Z = 3 * torch.randn(5, 16, 8, generator=g, dtype=torch.float64)
     out = localized_dmd(Z, 4, 1e-3)
-    tau = 9
-    s = int(window_starts(16, 4)[tau])
-    W = Z[1, s:s + 4].T  # d x tau_w
-    K = k_loc_naive(W[:, :-1], W[:, 1:], 1e-3)
-    assert _rel(out[1, tau], K @ Z[1, tau]) < 1e-8
+    assert _rel(out, Z) < 1e-3
+    # a direction no window has seen (the component of z_tau outside span X) is not passed on:
+    # with d < m the windows' dynamics cannot be exact and the readout differs from Z
+    Z2 = torch.randn(5, 16, 2, generator=g, dtype=torch.float64)
+    assert _rel(localized_dmd(Z2, 8, 1e-3), Z2) > 1e-2
+
+
+def test_localized_dmd_rejects_an_unknown_step():
+    with pytest.raises(ValueError, match="onestep"):
+        localized_dmd(torch.randn(1, 4, 3), 4, 1e-3, step="back")
 
 
 def test_localized_dmd_gradients_flow_and_are_finite():

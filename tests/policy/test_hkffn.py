@@ -87,3 +87,38 @@ def test_projector_follows_any_change_of_the_mask():
         spec = torch.fft.rfft(h, dim=1) * torch.tensor(mask, dtype=torch.float64).view(1, -1, 1)
         ref = torch.fft.irfft(spec, n=8, dim=1)
         assert torch.allclose(f(h)[0], ref, atol=1e-12)
+
+
+def _perturbed_hkffn(seed: int = 0) -> HybridKoopmanFFN:
+    torch.manual_seed(seed)
+    hk = HybridKoopmanFFN(32, 5, 16, 0.85, 0.99, 16, 24, 4, 1e-3, "gram", zero_init=False)
+    with torch.no_grad():
+        for p in hk.parameters():  # the zero-initialised MLP layers must count too
+            p.add_(0.1 * torch.randn_like(p))
+    return hk.eval()
+
+
+def test_folded_inference_path_equals_the_module_path():
+    hk = _perturbed_hkffn()
+    h = torch.randn(3, 16, 32)
+    ref_inv, ref_var, _ = hk(h)  # grad enabled: the plain module path
+    for ctx in (torch.no_grad, torch.inference_mode):
+        with ctx():
+            v_inv, v_var, _ = hk(h)  # folded weights
+        assert torch.allclose(v_inv, ref_inv, rtol=1e-4, atol=1e-5)
+        assert torch.allclose(v_var, ref_var, rtol=1e-4, atol=1e-5)
+
+
+def test_folded_weights_follow_any_change_of_the_parameters():
+    hk = _perturbed_hkffn()
+    h = torch.randn(2, 16, 32)
+    with torch.no_grad():
+        before = hk(h)[0].clone()
+        hk.inv.K_inv.mul_(0.5)  # an optimiser step or EMA update changes a parameter in place
+        after = hk(h)[0]
+    assert not torch.allclose(before, after)
+    assert torch.allclose(after, hk(h)[0].detach(), rtol=1e-4, atol=1e-5)  # equals the module path again
+    other = _perturbed_hkffn(1)
+    with torch.no_grad():
+        hk.load_state_dict(other.state_dict())
+        assert torch.allclose(hk(h)[0], other(h)[0], rtol=1e-4, atol=1e-5)

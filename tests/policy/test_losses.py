@@ -1,5 +1,6 @@
 """Fused co-training (Sec. 3.3, Alg. E.1, appendix B) against hand-computed values."""
 
+import dataclasses
 import math
 
 import pytest
@@ -86,9 +87,10 @@ def _manual(model, teacher, obs, x1, cfg, seed):
     xt = path(t_ct, x0[:n], x1[:n])
     xt2 = path(t2, x0[:n], x1[:n])
     st = model(obs_slice(obs, 0, n), xt, t_ct, dt)
+    dt_te = dt if cfg.teacher_dt == "same" else torch.zeros(n)  # the teacher's event variable
     with torch.no_grad():
-        te2 = teacher(obs_slice(obs, 0, n), xt2, t2, dt)
-        te1 = teacher(obs_slice(obs, 0, n), xt, t_ct, dt)
+        te2 = teacher(obs_slice(obs, 0, n), xt2, t2, dt_te)
+        te1 = teacher(obs_slice(obs, 0, n), xt, t_ct, dt_te)
     target = (xt2 + (1 - t2)[:, None, None] * te2.v - xt) / (1 - t_ct)[:, None, None]
     mu = st.v_inv.mean(0, keepdim=True)
     return {
@@ -122,14 +124,19 @@ def test_each_loss_term_matches_the_formulas():
     B = 10
     obs = {"agent_pos": torch.randn(B, 2, 5)}
     x1 = torch.randn(B, 4, 3)
-    total, parts = fused_loss(model, teacher, obs, x1, p.train, torch.Generator().manual_seed(7))
-    want = _manual(model, teacher, obs, x1, p.train, 7)
-    assert set(parts) == set(want)
-    for k in want:
-        assert parts[k] == pytest.approx(want[k], rel=1e-4, abs=1e-7), k
-        assert math.isfinite(parts[k])
-    assert total.item() == pytest.approx(sum(want.values()), rel=1e-4)
-    assert parts["var_flow"] > 0 and parts["ct_inv"] > 0
+    seen = {}
+    for teacher_dt in ("zero", "same"):
+        cfg = dataclasses.replace(p.train, teacher_dt=teacher_dt)
+        total, parts = fused_loss(model, teacher, obs, x1, cfg, torch.Generator().manual_seed(7))
+        want = _manual(model, teacher, obs, x1, cfg, 7)
+        assert set(parts) == set(want)
+        for k in want:
+            assert parts[k] == pytest.approx(want[k], rel=1e-4, abs=1e-7), (teacher_dt, k)
+            assert math.isfinite(parts[k])
+        assert total.item() == pytest.approx(sum(want.values()), rel=1e-4)
+        assert parts["var_flow"] > 0 and parts["ct_inv"] > 0
+        seen[teacher_dt] = parts["ct"]
+    assert seen["zero"] != pytest.approx(seen["same"], rel=1e-4)  # the teacher's dt really changes the target
 
 
 def test_switches_drop_terms():
