@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export RERUN_ANALYTICS ?= false
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv demo demo-policy test clean
+.PHONY: venv demo demo-train demo-policy test clean
 
 venv: $(STAMP)
 
@@ -19,10 +19,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
 
-# The main job, as far as it is built: collect a few dexart-bucket demos, train `tiny`,
-# serve it over Zenoh on loopback and run a client on dexart-bucket (scripts/demo.sh).
+# The main job: serve the bundled dexart-bucket checkpoint over Zenoh on loopback, run a client on
+# dexart-bucket against it with a Rerun recording, analyse the recording (scripts/demo.sh).
 demo: $(STAMP)
 	BIN=$(BIN) ./scripts/demo.sh
+
+# The whole path from nothing: collect a few dexart-bucket demos, train `tiny`, serve it, run a
+# client on dexart-bucket (scripts/demo_train.sh).
+demo-train: $(STAMP)
+	BIN=$(BIN) ./scripts/demo_train.sh
 
 # The model alone: synthetic demos, train `tiny`, one chunk at NFE 1 with its v_inv / v_var energies.
 demo-policy: $(STAMP)

@@ -40,6 +40,7 @@ class EpisodeResult:
     holds: int
     wall_s: float
     video: str | None = None
+    ever_success: bool = False  # the criterion held at some step (a transient success counts here)
 
 
 @dataclass
@@ -63,13 +64,16 @@ class RunSummary:
     wall_s: float
     per_episode: list[EpisodeResult] = field(default_factory=list)
     last_error: str = ""
+    ever_success_rate: float = 0.0
+    """share of episodes in which the success criterion held at some step (success_rate: at the last step)"""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     def to_text(self) -> str:
         lat = self.latency_ms
-        return (f"{self.env} with {self.policy}: success {self.success_rate:.0%} over {self.episodes} episode(s), "
+        return (f"{self.env} with {self.policy}: success {self.success_rate:.0%} over {self.episodes} episode(s) "
+                f"(at some step: {self.ever_success_rate:.0%}), "
                 f"length mean {self.mean_length:.1f}; latency p50 {lat['p50']:.2f} ms, p90 {lat['p90']:.2f} ms, "
                 f"p99 {lat['p99']:.2f} ms over {self.chunks} chunk(s); holds {self.holds}, retries {self.retries}, "
                 f"failovers {self.failovers}, clipped {self.clipped}, rejected {self.rejected_chunks}")
@@ -112,11 +116,13 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         obs, info = penv.reset(seed=seed + i)
         frames = [penv.render()] if video_dir else []
         success, reward, steps = bool(info.get("success", False)), 0.0, 0
+        ever = success
         while steps < cap:
             obs, r, terminated, truncated, info = penv.step()
             steps += 1
             reward += float(r)
             success = bool(info.get("success", False))  # judged at the last step
+            ever = ever or success
             if video_dir:
                 frames.append(penv.render())
             if terminated or truncated or (success and stop_on_success):
@@ -125,7 +131,8 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         if video_dir and frames and frames[0] is not None:
             video = _save_gif(frames, Path(video_dir) / f"{env_id or 'env'}_ep{i:03d}_seed{seed + i}.gif")
         results.append(EpisodeResult(index=i, seed=seed + i, success=success, steps=steps, reward=reward,
-                                     holds=ex.stats.holds - holds0, wall_s=time.perf_counter() - t0, video=video))
+                                     holds=ex.stats.holds - holds0, wall_s=time.perf_counter() - t0, video=video,
+                                     ever_success=ever))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(success=f"{np.mean([r.success for r in results]):.0%}")
@@ -136,6 +143,7 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
     return RunSummary(
         env=env_id, policy=source.metadata.name, episodes=episodes,
         success_rate=float(np.mean([r.success for r in results])) if results else 0.0,
+        ever_success_rate=float(np.mean([r.ever_success for r in results])) if results else 0.0,
         episode_lengths=lengths, mean_length=float(np.mean(lengths)) if lengths else 0.0,
         latency_ms=_pct(s.rtt_ms), server_infer_ms=_pct(s.infer_ms), steps=s.steps, chunks=s.chunks,
         holds=s.holds, retries=s.retries, failovers=s.failovers, failures=s.failures, clipped=s.clipped,

@@ -202,6 +202,10 @@ def train(data: str | Path, config: str, out: str | Path, steps: int | None = No
             for m in model.modules():
                 if hasattr(m, "freeze") and hasattr(m, "frozen"):
                     m.freeze()
+                    if rank == 0 and bool(m.mask.all()):
+                        print(f"kf-train: warning: the frequency mask keeps every bin ({m.mask.numel()} of "
+                              f"{m.mask.numel()}) at alpha={m.alpha}: X_var = 0, so the variant branch is idle "
+                              "(v_var is constant); lower model.alpha or use a longer horizon", file=sys.stderr)
         rng = np.random.default_rng([tc.seed, step, rank])
         gen = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**62)))
         obs, x1 = _to_torch(tr.sample(tc.batch_size, rng), norm, device)

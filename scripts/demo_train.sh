@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
-# The main job, as far as it is built (make demo): the whole path on one machine, on loopback.
+# The whole path from nothing (make demo-train): collect, train, serve, run a client, on loopback.
 #   1. collect a few expert demonstrations on dexart-bucket (kf-collect -> zarr)
 #   2. train the `tiny` KoopmanFlow on them (kf-train, resumable)
 #   3. serve the checkpoint (kf-serve, Zenoh on 127.0.0.1)
 #   4. run a client on dexart-bucket against it (kf-client), printing the summary
-# Until a trained checkpoint is bundled, the policy is tiny and trained for a minute: it shows the
-# path working, not a task solved. Outputs under runs/demo/.
+# The policy is tiny and trained for a minute: it shows the path working, not the task solved (the
+# bundled checkpoint is what `make demo` serves). Outputs under runs/demo-train/.
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
-OUT=${OUT:-runs/demo}
+OUT=${OUT:-runs/demo-train}
 EPISODES=${EPISODES:-8}
 STEPS=${STEPS:-300}
 PORT=${PORT:-$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}

@@ -69,6 +69,8 @@ def test_runner_summary_counts_success_and_lengths():
     assert "success 100%" in s.to_text()
     s3 = run_episodes(BlipEnv(), InProcessSource(DummyPolicy()), episodes=1)
     assert s3.success_rate == 0.0  # a transient success mid-episode is not an episode's success
+    assert s3.ever_success_rate == 1.0 and s3.per_episode[0].ever_success  # but it is reported as one
+    assert "at some step: 100%" in s3.to_text()
 
 
 def test_spec_mismatch_is_refused_up_front():

@@ -96,3 +96,13 @@ def test_torchrun_two_cpu_processes(data, tmp_path):
     h = json.loads((tmp_path / "ddp" / "losses.json").read_text())
     assert h["run"]["world_size"] == 2 and h["train"][-1]["step"] == 6
     load_checkpoint(tmp_path / "ddp")
+
+
+def test_warns_when_the_mask_leaves_the_variant_branch_idle(data, tmp_path, capsys):
+    kw = dict(progress=False, overrides=["train.batch_size=8", "train.log_every=100", "train.ckpt_every=100"])
+    train(data, "tiny", tmp_path / "all", steps=3, **kw, obs_keys=["agent_pos"])
+    assert "warning" not in capsys.readouterr().err  # alpha 0.85 on this data drops a bin
+    train(data, "tiny", tmp_path / "kept", steps=3, obs_keys=["agent_pos"], progress=False,
+          overrides=kw["overrides"] + ["model.alpha=1.0"])
+    err = capsys.readouterr().err
+    assert "frequency mask keeps every bin" in err and "alpha=1.0" in err
