@@ -11,8 +11,8 @@ rounding differs at ~1e-6 relative):
 
 where each Lift is f(x) = x W + gelu(x W_1 + b_1) W_2 + b_2 (row vectors) and P the projection.
 The two matmuls on the same input (the lift's linear part and its MLP's first layer) become one.
-The folded weights are cached and rebuilt whenever any parameter changes (tensor version counters),
-so a training step, ``load_state_dict`` or an EMA copy never leave them stale.
+The folded weights are cached and rebuilt whenever any parameter changes (version counters, storage pointers),
+so a training step, ``load_state_dict``, an EMA update or a move to another device never leave them stale.
 """
 
 from __future__ import annotations
@@ -63,12 +63,19 @@ class FoldedHKFFN:
 
     def __init__(self):
         self._key: tuple | None = None
+        self._params: list | None = None
         self._inv: _Folded | None = None
         self._var: _Folded | None = None
 
-    @staticmethod
-    def _version(hk) -> tuple:
-        return tuple((id(p), p._version) for p in hk.parameters())
+    def _version(self, hk) -> tuple:
+        # hk.parameters() walks the module tree (~50 us at batch 1, a quarter of the folded HKFFN):
+        # the parameter objects are listed once, their version counters read on every call. In-place
+        # changes (optimiser steps, EMA updates, load_state_dict) bump the counters, a move to another
+        # device or dtype (``.data`` replaced) changes the storage pointer; replacing a submodule of a
+        # live HKFFN is not something the model does.
+        if self._params is None:
+            self._params = list(hk.parameters())
+        return tuple((p._version, p.data_ptr()) for p in self._params)
 
     def _get(self, hk) -> tuple[_Folded, _Folded]:
         key = self._version(hk)

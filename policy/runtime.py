@@ -21,7 +21,7 @@ from .model import KoopmanFlowNet
 from .normalizer import Normalizer
 from .sampling import sample
 
-__all__ = ["PolicyRuntime", "make_random_checkpoint", "CheckpointError"]
+__all__ = ["PolicyRuntime", "make_random_checkpoint", "random_checkpoint_for_env", "CheckpointError"]
 
 
 class PolicyRuntime:
@@ -108,3 +108,14 @@ def make_random_checkpoint(out_dir: str | Path, obs_spec: dict[str, dict], actio
     return save_checkpoint(out_dir, model.eval(), norm, obs_spec, name, p.default_nfe,
                            training={"kind": "random-init", "seed": seed, "config": config},
                            action_low=lo, action_high=hi)
+
+
+def random_checkpoint_for_env(env, out_dir: str | Path, name: str = "random", config: str = "tiny",
+                              seed: int = 0) -> Path:
+    """``make_random_checkpoint`` shaped to a Gymnasium env: the observation spec from its Dict
+    observation space (float32), the action dimension and bounds from its Box action space. ``env`` is
+    any object with those two spaces (policy/ never imports envs/)."""
+    spec = {k: {"shape": list(s.shape), "dtype": "float32"} for k, s in env.observation_space.spaces.items()}
+    return make_random_checkpoint(out_dir, obs_spec=spec, action_dim=env.action_space.shape[0], config=config,
+                                  name=name, seed=seed, action_low=env.action_space.low,
+                                  action_high=env.action_space.high)

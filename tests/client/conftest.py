@@ -77,14 +77,11 @@ def procs():
 
 def _ckpt_for(env_id: str, out: Path) -> Path:
     from koopmanflow.envs import make_env
-    from koopmanflow.policy.runtime import make_random_checkpoint
+    from koopmanflow.policy.runtime import random_checkpoint_for_env
 
     env = make_env(env_id)
     try:
-        spec = {k: {"shape": list(s.shape), "dtype": "float32"} for k, s in env.observation_space.spaces.items()}
-        return make_random_checkpoint(out, obs_spec=spec, action_dim=env.action_space.shape[0], config="tiny",
-                                      name="tiny-test", seed=0, action_low=env.action_space.low,
-                                      action_high=env.action_space.high)
+        return random_checkpoint_for_env(env, out, name="tiny-test")
     finally:
         env.close()
 
