@@ -11,7 +11,8 @@ vectors z; ``k_loc`` forms K_loc itself (tests, analysis). The SVD variant uses 
 K_loc = Y V diag(s / (s^2 + lambda)) U^T (filter factors), which is the same operator.
 
 All functions take batched tensors: X, Y (..., d, m). The small m x m systems are solved in float64
-(ours): with lambda = 1e-3 a float32 Gram matrix of large latents loses most digits.
+(ours): with lambda = 1e-3 a float32 Gram matrix of large latents loses most digits. ``localized_dmd``
+applies the solved operator in the latents' own dtype.
 """
 
 from __future__ import annotations
@@ -27,9 +28,12 @@ def _pinv_rows(X: torch.Tensor, lam: float, solver: str = "gram") -> torch.Tenso
     """
     Xd = X.double()
     if solver == "gram":
-        m = Xd.shape[-1]
-        G = Xd.transpose(-1, -2) @ Xd + lam * torch.eye(m, dtype=Xd.dtype, device=Xd.device)
-        return torch.linalg.solve(G, Xd.transpose(-1, -2))
+        Xt = Xd.transpose(-1, -2)
+        G = Xt @ Xd
+        G.diagonal(dim1=-2, dim2=-1).add_(lam)  # + lam I, without building I on every call
+        # G is symmetric positive definite (eigenvalues >= lam > 0), so the LU solve cannot fail on
+        # finite input: skip solve's per-call error checks (a host sync each, a fifth of the DMD at batch 1)
+        return torch.linalg.solve_ex(G, Xt, check_errors=False)[0]
     if solver == "svd":
         U, s, Vh = torch.linalg.svd(Xd, full_matrices=False)
         return Vh.transpose(-1, -2) @ ((s / (s * s + lam)).unsqueeze(-1) * U.transpose(-1, -2))
@@ -62,6 +66,18 @@ def window_starts(T: int, tau_w: int) -> torch.Tensor:
     return (tau - w // 2).clamp(0, T - w)
 
 
+_INDEX: dict = {}
+
+
+def _onestep_index(T: int, w: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """For tau = 1..T-1: the window tau uses and the column of its X that holds z_{tau-1}."""
+    key = (T, w, device)
+    if key not in _INDEX:
+        s = window_starts(T, w)[1:]
+        _INDEX[key] = (s.to(device), (torch.arange(1, T) - 1 - s).to(device))
+    return _INDEX[key]
+
+
 def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = "gram",
                   step: str = "onestep") -> torch.Tensor:
     """Pass every step's latent through its local Koopman operator K_loc(W(tau)) (Eq. 4).
@@ -85,22 +101,44 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
     - each output is written at tau (no averaging of overlaps: one window per step);
     - T < tau_w: one window of all T steps (m = T - 1).
     K_loc = Y A with A = (X^T X + lambda I)^-1 X^T is applied as Y (A z): one m x m solve per window,
-    nothing d x d.
+    nothing d x d. For ``onestep`` (Gram form) even A is not needed: z_{tau-1} is a column of the
+    window's X, x_j = X e_j, and with G = X^T X + lambda I
+
+        K_loc x_j = Y G^-1 X^T X e_j = Y G^-1 (G - lambda I) e_j = y_j - lambda (Y G^-1) e_j,
+
+    so out[:, tau] = z_tau - lambda (G^-1 Y^T)[j, :]: one solve against Y^T and a subtraction (exact
+    algebra; a third of the ops, which is what costs at batch 1).
     """
     if step not in ("onestep", "advance"):
         raise ValueError(f"step must be 'onestep' or 'advance', got {step!r}")
     Bsz, T, d = Z.shape
     w = min(tau_w, T)
+    if step == "onestep" and solver == "gram":
+        Zd = Z.double()
+        if T <= tau_w:  # one window of all T steps: X = Z_0..T-2, Y = Z_1..T-1 as rows, step tau is row tau - 1
+            Xr, Yr = Zd[:, :-1], Zd[:, 1:]  # (B, m, d)
+        else:
+            win = Zd.unfold(1, w, 1).transpose(-1, -2)  # (B, n_win, w, d): each window's states as rows
+            Xr, Yr = win[..., :-1, :], win[..., 1:, :]
+        G = Xr @ Xr.transpose(-1, -2)
+        G.diagonal(dim1=-2, dim2=-1).add_(lam)
+        # G is symmetric positive definite (eigenvalues >= lam): a Cholesky solve, unchecked (no host sync)
+        R = torch.cholesky_solve(Yr, torch.linalg.cholesky_ex(G, check_errors=False)[0])  # G^-1 Y^T
+        if T > tau_w:
+            s, j = _onestep_index(T, w, Z.device)
+            R = R[:, s, j]  # (B, T - 1, d): the row of step tau's window that holds z_tau
+        return torch.cat([Zd[:, :1], torch.add(Zd[:, 1:], R, alpha=-lam)], dim=1).to(Z.dtype)
     win = Z.unfold(1, w, 1)  # (B, n_win, d, w): columns are states
     X, Y = win[..., :-1], win[..., 1:]
-    A = _pinv_rows(X, lam, solver)  # (B, n_win, m, d)
-    Zd = Z.double()
-    src = Zd if step == "advance" else torch.cat([Zd[:, :1], Zd[:, :-1]], dim=1)  # z fed at each tau
+    # the m x m solve runs in float64; A = (X^T X + lam I)^-1 X^T is bounded (its singular values are
+    # s / (s^2 + lam) <= 1 / (2 sqrt(lam)) ~ 16), so applying it in Z's dtype loses nothing that matters
+    A = _pinv_rows(X, lam, solver).to(Z.dtype)  # (B, n_win, m, d)
+    src = Z if step == "advance" else torch.cat([Z[:, :1], Z[:, :-1]], dim=1)  # z fed at each tau
     if win.shape[1] == 1:  # T <= tau_w: every step uses the one window
-        out = (Y[:, 0].double() @ (A[:, 0] @ src.transpose(1, 2))).transpose(1, 2)  # (B, T, d)
+        out = (Y[:, 0] @ (A[:, 0] @ src.transpose(1, 2))).transpose(1, 2)  # (B, T, d)
     else:
         starts = window_starts(T, w).to(Z.device)
-        out = (Y[:, starts].double() @ (A[:, starts] @ src.unsqueeze(-1))).squeeze(-1)
+        out = (Y[:, starts] @ (A[:, starts] @ src.unsqueeze(-1))).squeeze(-1)
     if step == "onestep":
-        out = torch.cat([Zd[:, :1], out[:, 1:]], dim=1)
-    return out.to(Z.dtype)
+        out = torch.cat([Z[:, :1], out[:, 1:]], dim=1)
+    return out

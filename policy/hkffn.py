@@ -96,18 +96,33 @@ class FourierFilter(nn.Module):
 
     def projector(self, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
         """P (T x T) with X_inv = P h along tau: P = IRFFT(mask * RFFT(I)). The filter is linear, so one
-        small matmul replaces rfft -> mask -> irfft on the hot path. Cached with the mask it was made
-        from, so any change of the mask (training, load_state_dict, an EMA copy) rebuilds it."""
+        small matmul replaces rfft -> mask -> irfft on the hot path. Cached under the mask's version
+        counter and storage pointer, so any change of the mask (training, load_state_dict, an EMA copy,
+        a move to another device) rebuilds it; comparing the mask's values instead costs a host sync
+        per call (~25 us at batch 1)."""
         device = device or self.mask.device
+        m = self.mask  # a model built under inference_mode has no version counters: compare values
+        key = tuple(m.tolist()) if m.is_inference() else (m._version, m.data_ptr())
         hit = self._P.get((dtype, device))
-        if hit is not None and torch.equal(hit[0], self.mask):
+        if hit is not None and hit[0] == key:
             return hit[1]
         with torch.inference_mode(False):  # normal tensors: the cache also serves training
             eye = torch.eye(self.T, dtype=torch.float64)
             spec = torch.fft.rfft(eye, dim=0) * self.mask.cpu().view(-1, 1)
             P = torch.fft.irfft(spec, n=self.T, dim=0).to(dtype=dtype, device=device)
-            self._P[(dtype, device)] = (self.mask.clone(), P)
+            self._P[(dtype, device)] = (key, P)
         return P
+
+    def stacked_projector(self, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+        """[P; I - P] (2T x T): [X_inv; X_var] stacked along tau from one matmul (the folded inference path)."""
+        P = self.projector(dtype, device)
+        hit = self._P.get(("stacked", dtype, P.device))
+        if hit is not None and hit[0] is P:
+            return hit[1]
+        with torch.inference_mode(False):
+            S = torch.cat([P, torch.eye(self.T, dtype=P.dtype, device=P.device) - P])
+        self._P[("stacked", dtype, P.device)] = (P, S)
+        return S
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.training and not bool(self.frozen):

@@ -2,6 +2,7 @@
 
 import itertools
 
+import pytest
 import torch
 
 from koopmanflow.policy.hkffn import FourierFilter, HybridKoopmanFFN, energy_mask, parseval_weights
@@ -89,17 +90,19 @@ def test_projector_follows_any_change_of_the_mask():
         assert torch.allclose(f(h)[0], ref, atol=1e-12)
 
 
-def _perturbed_hkffn(seed: int = 0) -> HybridKoopmanFFN:
+def _perturbed_hkffn(seed: int = 0, dynamic_dim: int = 24) -> HybridKoopmanFFN:
     torch.manual_seed(seed)
-    hk = HybridKoopmanFFN(32, 5, 16, 0.85, 0.99, 16, 24, 4, 1e-3, "gram", zero_init=False)
+    hk = HybridKoopmanFFN(32, 5, 16, 0.85, 0.99, 16, dynamic_dim, 4, 1e-3, "gram", zero_init=False)
     with torch.no_grad():
         for p in hk.parameters():  # the zero-initialised MLP layers must count too
             p.add_(0.1 * torch.randn_like(p))
     return hk.eval()
 
 
-def test_folded_inference_path_equals_the_module_path():
-    hk = _perturbed_hkffn()
+@pytest.mark.parametrize("dynamic_dim", [24, 16])  # 16 == koopman_dim: the two branches run stacked
+def test_folded_inference_path_equals_the_module_path(dynamic_dim):
+    hk = _perturbed_hkffn(dynamic_dim=dynamic_dim)
+    assert (hk._folded._get(hk)[2] is not None) == (dynamic_dim == 16)
     h = torch.randn(3, 16, 32)
     ref_inv, ref_var, _ = hk(h)  # grad enabled: the plain module path
     for ctx in (torch.no_grad, torch.inference_mode):
@@ -122,3 +125,21 @@ def test_folded_weights_follow_any_change_of_the_parameters():
     with torch.no_grad():
         hk.load_state_dict(other.state_dict())
         assert torch.allclose(hk(h)[0], other(h)[0], rtol=1e-4, atol=1e-5)
+
+
+def test_a_model_built_under_inference_mode_still_serves():
+    # inference tensors carry no version counters: the caches fall back to comparing / refolding
+    ref = _perturbed_hkffn(dynamic_dim=16)
+    h = torch.randn(2, 16, 32)
+    with torch.inference_mode():
+        hk = _perturbed_hkffn(dynamic_dim=16)
+        a = hk(h)[0].clone()
+        hk.inv.K_inv.mul_(0.5)
+        hk.filter.mask.fill_(True)
+        b, b_var, _ = hk(h)
+        x_inv, x_var = hk.filter(h)  # the module path, step by step
+        want_inv, want_var = hk.Proj_inv(hk.inv(x_inv)[0]), hk.Proj_var(hk.var(x_var))
+    assert torch.allclose(a, ref(h)[0].detach(), rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(a, b)
+    assert torch.equal(x_var, torch.zeros_like(x_var))  # all bins kept: the new mask was seen
+    assert torch.allclose(b, want_inv, rtol=1e-4, atol=1e-5) and torch.allclose(b_var, want_var, rtol=1e-4, atol=1e-5)
