@@ -6,6 +6,8 @@ Two processes on loopback, one Zenoh session each, the same transport settings f
 - this process measures, interleaved in rounds so both see the same machine noise:
   raw:      querier round trip of the real request bytes to the bare queryable (the floor);
   act:      PolicyClient.act round trip; overhead = round trip - the server-reported inference time;
+  busy:     PolicyClient(busy_poll=True).act to the same replica (polls for the reply, no sleeping
+            thread to wake), and raw_busy, the bare queryable's reply polled for the same way;
   zero:     the same through a policy with an instant infer (our code's cost without the model's idle gap);
   gap:      the bare queryable after sleeping the model's median time, minus that sleep (the floor for a
             request with a model-long gap: threads that slept get woken on a shared CPU);
@@ -224,11 +226,14 @@ def run_client(args) -> dict:
         gap_floor = []
         zclient = PolicyClient.connect("kf/bench-zero", session=session, timeout=10.0)
         rclient = PolicyClient.connect("kf/bench-rr", session=session, timeout=10.0)
+        bclient = PolicyClient.connect("kf/bench-b16", session=session, timeout=10.0, busy_poll=True)
         raw, rtt, infer, overhead, zero, rtt_rr = [], [], [], [], [], []
+        raw_busy, busy = [], []
         for i in range(200):  # warm-up of every path
             for r in raw_q.get(payload=raw_payload):
                 r.ok.payload.to_bytes()
             client.act(obs)
+            bclient.act(obs)
             zclient.act(obs)
             rclient.act(obs, step=i, recording=RERUN_RECORDING)
         rr_step = 200
@@ -248,6 +253,13 @@ def run_client(args) -> dict:
             for i in range(per):
                 ch = zclient.act(obs, step=i)
                 zero.append(ch.rtt_ms - ch.infer_ms)
+            for _ in range(per):  # the floor for a polling client: the same raw query, its reply polled for
+                t = time.perf_counter()
+                bclient._first_reply(raw_q.get(payload=raw_payload)).ok.payload.to_bytes()
+                raw_busy.append((time.perf_counter() - t) * 1e3)
+            for i in range(per):
+                ch = bclient.act(obs, step=i)
+                busy.append(ch.rtt_ms - ch.infer_ms)
             for _ in range(max(1, per // 4)):  # a quarter as many: each one sleeps a model time
                 t = time.perf_counter()
                 for r in gap_q.get(payload=raw_payload):
@@ -268,6 +280,7 @@ def run_client(args) -> dict:
         client.close()
         zclient.close()
         rclient.close()
+        bclient.close()
         thr_on, b_on = throughput(session, "kf/bench-b16", obs, args.seconds)
         thr_off, b_off = throughput(session, "kf/bench-b1", obs, args.seconds)
         session.close()
@@ -287,6 +300,8 @@ def run_client(args) -> dict:
         "raw_zenoh_p50_ms": pct(raw, 50), "raw_zenoh_p90_ms": pct(raw, 90), "raw_zenoh_p99_ms": pct(raw, 99),
         "raw_zenoh_after_gap_p50_ms": pct(gap_floor, 50), "raw_zenoh_after_gap_p99_ms": pct(gap_floor, 99),
         "overhead_zero_model_p50_ms": pct(zero, 50), "overhead_zero_model_p99_ms": pct(zero, 99),
+        "overhead_busy_poll_p50_ms": pct(busy, 50), "overhead_busy_poll_p90_ms": pct(busy, 90),
+        "overhead_busy_poll_p99_ms": pct(busy, 99), "raw_zenoh_busy_poll_p50_ms": pct(raw_busy, 50),
         "act_rtt_p50_ms": pct(rtt, 50), "act_rtt_p99_ms": pct(rtt, 99), "infer_p50_ms": pct(infer, 50),
         "batching_speedup_16": thr_on / thr_off, "throughput_batching_on_rps": thr_on,
         "throughput_batching_off_rps": thr_off, "mean_batch_on": float(np.mean(b_on)),
@@ -306,9 +321,14 @@ def run_client(args) -> dict:
     res["overhead_p50_over_raw"] = res["overhead_p50_ms"] / res["raw_zenoh_p50_ms"]
     res["overhead_p50_over_raw_after_gap"] = res["overhead_p50_ms"] / res["raw_zenoh_after_gap_p50_ms"]
     res["overhead_zero_model_p50_over_raw"] = res["overhead_zero_model_p50_ms"] / res["raw_zenoh_p50_ms"]
+    res["overhead_busy_poll_p50_over_raw_busy_poll"] = res["overhead_busy_poll_p50_ms"] / res["raw_zenoh_busy_poll_p50_ms"]
     res["targets"] = {k: {"target": v, "value": res[k],
                           "met": res[k] >= v if k == "batching_speedup_16" else res[k] <= v}
                       for k, v in TARGETS.items()}
+    # the same latency targets for a client that polls for its replies (PolicyClient(busy_poll=True))
+    busy_vals = {"overhead_p50_ms": res["overhead_busy_poll_p50_ms"], "overhead_p99_ms": res["overhead_busy_poll_p99_ms"],
+                 "overhead_p50_over_raw": res["overhead_busy_poll_p50_ms"] / res["raw_zenoh_p50_ms"]}
+    res["targets_busy_poll"] = {k: {"target": TARGETS[k], "value": v, "met": v <= TARGETS[k]} for k, v in busy_vals.items()}
     return res
 
 
@@ -332,7 +352,8 @@ def main(argv=None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     for k in ("raw_zenoh_p50_ms", "raw_zenoh_after_gap_p50_ms", "overhead_zero_model_p50_ms", "overhead_p50_ms",
-              "overhead_p99_ms", "overhead_p50_over_raw", "overhead_p50_over_raw_after_gap", "infer_p50_ms",
+              "overhead_p99_ms", "overhead_p50_over_raw", "overhead_p50_over_raw_after_gap", "raw_zenoh_busy_poll_p50_ms",
+              "overhead_busy_poll_p50_ms", "overhead_busy_poll_p99_ms", "infer_p50_ms",
               "batching_speedup_16", "rerun_off_rtt_p50_ms", "rerun_on_rtt_p50_ms", "rerun_overhead_ratio"):
         print(f"{k:34s} {res[k]:.3f}")
     print("targets:", {k: v["met"] for k, v in res["targets"].items()})

@@ -45,6 +45,7 @@ class ClientArgs:
     connect_timeout: float = 10.0
     zenoh_config: str | None = None
     low_latency: bool = False
+    busy_poll: bool = False  # poll for replies instead of sleeping (PolicyClient busy_poll): lower latency, one busy core
     stop_on_success: bool = False
     progress: bool = True
     image: bool = False  # ask the env for camera images too (logged to Rerun; a policy may ignore them)
@@ -99,7 +100,8 @@ def run_client(args: ClientArgs) -> dict:
     telemetry = None
     try:
         with PolicyClient.connect(args.key, settings=settings, prefix=args.prefix, timeout=args.timeout,
-                                  retries=args.retries, connect_timeout=args.connect_timeout) as client:
+                                  retries=args.retries, connect_timeout=args.connect_timeout,
+                                  busy_poll=args.busy_poll) as client:
             md = client.metadata
             print(f"kf-client: {args.env} -> {client.keys.base} ({md.name}, replicas {client.live_replicas()}, "
                   f"T={md.horizon}, n_action_steps={md.n_action_steps}, n_obs_steps={md.n_obs_steps})", flush=True)
@@ -156,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect-timeout", type=float, default=10.0)
     ap.add_argument("--zenoh-config", default=None, metavar="FILE")
     ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
+    ap.add_argument("--busy-poll", action="store_true",
+                    help="poll for each reply instead of sleeping until it arrives: lower latency, at the cost of a "
+                         "CPU core kept busy while a chunk is in flight")
     ap.add_argument("--stop-on-success", action="store_true",
                     help="end an episode at the first step reporting success (default: run it out; success is judged at its last step)")
     ap.add_argument("--no-progress", action="store_true")
@@ -176,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
                           key=a.key, prefix=a.prefix, seed=a.seed, nfe=a.nfe, instances=a.instances, json=a.json,
                           video=a.video, timeout=a.timeout, retries=a.retries, prefetch=a.prefetch,
                           max_steps=a.max_steps, connect_timeout=a.connect_timeout, zenoh_config=a.zenoh_config,
-                          low_latency=a.low_latency, stop_on_success=a.stop_on_success, progress=not a.no_progress,
+                          low_latency=a.low_latency, busy_poll=a.busy_poll, stop_on_success=a.stop_on_success, progress=not a.no_progress,
                           rerun=a.rerun, rerun_web_port=a.rerun_web_port, image=a.image)
         run_client(args)
     except (ValueError, HandshakeError, SpecMismatch, PolicyError, PolicyTimeout, RuntimeError) as e:

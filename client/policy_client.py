@@ -5,12 +5,19 @@ versions and specs are checked), subscribe to the liveliness tokens ``.../alive/
 each request to ONE live replica through a reusable querier (so it runs once); on a timeout or an
 `overloaded` refusal it retries on another live replica. Other refusals (bad_shape, ...) are the
 caller's bug and raise at once.
+
+Waiting for the reply: by default the calling thread blocks in Zenoh's reply channel. With
+``busy_poll=True`` it polls the channel and yields the CPU between polls (``os.sched_yield``) instead
+of sleeping, so the reply does not wait for a sleeping thread to be woken: measured on the 2-core
+dev VM, the round trip minus the model's time fell from 1.8 to 1.35 ms p50 (bench/serving.py has
+both). The price is a CPU core kept busy while a chunk is in flight: opt in where a core is spare.
 """
 
 from __future__ import annotations
 
 import itertools
 import logging
+import os
 import threading
 import time
 from typing import Mapping
@@ -55,10 +62,12 @@ class PolicyClient:
     """A connection to one served policy (any number of replicas). Thread-safe ``act``."""
 
     def __init__(self, session: zenoh.Session, keys: PolicyKeys, metas: dict[str, Meta], *,
-                 timeout: float = 1.0, retries: int = 1, pin_replica: str | None = None, owns_session: bool = True):
+                 timeout: float = 1.0, retries: int = 1, pin_replica: str | None = None, owns_session: bool = True,
+                 busy_poll: bool = False):
         if timeout <= 0:
             raise ValueError(f"timeout must be > 0 s, got {timeout}")
         self.session, self.keys, self.timeout, self.retries = session, keys, float(timeout), int(retries)
+        self.busy_poll = bool(busy_poll)
         self._owns = owns_session
         self._metas = dict(metas)
         self.meta: Meta = next(iter(metas.values()))
@@ -77,7 +86,7 @@ class PolicyClient:
     @classmethod
     def connect(cls, key: str | None = None, *, settings: TransportSettings | None = None,
                 session: zenoh.Session | None = None, prefix: str = "kf", timeout: float = 1.0, retries: int = 1,
-                connect_timeout: float = 10.0) -> "PolicyClient":
+                connect_timeout: float = 10.0, busy_poll: bool = False) -> "PolicyClient":
         """Open (or reuse) a session and handshake with the policy at ``key``.
 
         key: '<prefix>/<policy>', '<prefix>/<policy>/act/<replica>' (pins one replica) or None
@@ -102,7 +111,8 @@ class PolicyClient:
                 time.sleep(0.1)
             keys = keys or PolicyKeys(policy=name, prefix=prefix)
             log.info("connected to %s, replicas %s", keys.base, sorted(metas))
-            return cls(session, keys, metas, timeout=timeout, retries=retries, pin_replica=pin, owns_session=owns)
+            return cls(session, keys, metas, timeout=timeout, retries=retries, pin_replica=pin, owns_session=owns,
+                       busy_poll=busy_poll)
         except BaseException:
             if owns:
                 session.close()
@@ -238,7 +248,8 @@ class PolicyClient:
                     self.counters["retries"] += 1
             t0 = time.perf_counter()
             result: ActReply | ErrorReply | None = None
-            for r in self._querier(replica).get(payload=payload):
+            r = self._first_reply(self._querier(replica).get(payload=payload))
+            if r is not None:  # one reply per request: the final message is not waited for
                 sample = r.ok
                 if sample is not None:
                     result = decode_reply(sample.payload.to_bytes())
@@ -247,7 +258,6 @@ class PolicyClient:
                         result = decode_reply(r.err.payload.to_bytes())
                     except ProtocolError:  # a Zenoh error, e.g. 'Timeout'
                         last = f"replica {replica}: {r.err.payload.to_string()}"
-                break  # one reply per request: do not wait for the final message
             rtt = (time.perf_counter() - t0) * 1e3
             if isinstance(result, ActReply):
                 return self._chunk(result, rid, step, rtt, attempt + 1, failovers)
@@ -262,6 +272,27 @@ class PolicyClient:
             avoid.add(replica)
         raise PolicyTimeout(f"request {rid} to {self.keys.base} failed after {1 + self.retries} attempt(s) "
                             f"of {self.timeout:.2f} s: {last}")
+
+    def _first_reply(self, replies) -> "zenoh.Reply | None":
+        """The first reply of a query, or None when the query ends without one (the queryable went away).
+        Zenoh's querier timeout answers with an error reply, so neither way waits past ``timeout``."""
+        if not self.busy_poll:
+            for r in replies:
+                return r
+            return None
+        deadline = time.monotonic() + self.timeout + 1.0  # Zenoh times out first; a fallback only
+        while True:
+            try:
+                r = replies.try_recv()
+            except zenoh.ZError:  # the channel closed without a reply
+                return None
+            if r is not None:
+                return r
+            if time.monotonic() > deadline:
+                for r in replies:  # blocking from here on: the channel answers or closes
+                    return r
+                return None
+            os.sched_yield()  # let the thread that delivers the reply run, without going to sleep
 
     def _chunk(self, rep: ActReply, rid: int, step: int, rtt: float, attempts: int, failovers: int) -> Chunk:
         if rep.id != rid:

@@ -1,0 +1,74 @@
+"""PolicyClient(busy_poll=True): polls the reply channel instead of sleeping in it. The same answers,
+under concurrency, and the same timeouts: a query that ends without a reply, or gets none in time,
+is a PolicyTimeout within the client's timeout, never a spin forever."""
+
+import threading
+import time
+
+import pytest
+import zenoh
+from dummy_server import DummyPolicy, dummy_obs
+
+from koopmanflow.client import PolicyClient, PolicyTimeout
+from koopmanflow.protocol import TransportSettings
+
+
+def _connect(ep, **kw):
+    return PolicyClient.connect("kf/dummy", settings=TransportSettings(connect=[ep], listen=[]), busy_poll=True, **kw)
+
+
+def test_busy_poll_clients_get_their_own_replies_under_concurrency(serve_dummy):
+    policy = DummyPolicy(delay_s=0.002)
+    server, ep = serve_dummy(policy)
+    clients = [_connect(ep, timeout=5.0) for _ in range(4)]
+    errors = []
+
+    def run(c):
+        try:
+            for q in range(50):
+                value = c * 1000 + q
+                chunk = clients[c].act(dummy_obs(float(value)), step=q)
+                if chunk.actions[0, 0] != value:
+                    errors.append((c, q, float(chunk.actions[0, 0])))
+        except Exception as e:
+            errors.append((c, repr(e)))
+
+    ts = [threading.Thread(target=run, args=(c,)) for c in range(4)]
+    [t.start() for t in ts]
+    [t.join(60) for t in ts]
+    try:
+        assert not errors, errors[:5]
+        assert clients[0].stats()["ok"] == 200
+    finally:
+        for c in clients:
+            c.close()
+
+
+def test_busy_poll_times_out_on_a_slow_replica(serve_dummy, client_session):
+    server, ep = serve_dummy(DummyPolicy(delay_s=1.0))  # alive, but answers after the client gave up
+    client = PolicyClient.connect("kf/dummy", session=client_session(ep), timeout=0.3, retries=0, busy_poll=True)
+    try:
+        t = time.monotonic()
+        with pytest.raises(PolicyTimeout, match="Timeout|no reply"):
+            client.act(dummy_obs(1.0))
+        took = time.monotonic() - t
+        assert 0.25 < took < 0.3 + 0.4, f"busy-poll wait took {took:.2f} s"
+        assert client.counters["timeouts"] == 1
+    finally:
+        client.close()
+
+
+def test_first_reply_returns_none_when_the_query_closes_without_one(serve_dummy, client_session):
+    server, ep = serve_dummy(DummyPolicy())
+    session = client_session(ep)
+    client = PolicyClient.connect("kf/dummy", session=session, timeout=2.0, retries=0, busy_poll=True)
+    q = session.declare_queryable("kf/dummy/drops", lambda q: q.drop())  # answers nothing, ends the query
+    try:
+        time.sleep(0.2)
+        t = time.monotonic()
+        assert client._first_reply(session.get("kf/dummy/drops")) is None
+        assert time.monotonic() - t < 1.0
+        assert isinstance(client._first_reply(session.get(server.keys.meta)), zenoh.Reply)
+    finally:
+        q.undeclare()
+        client.close()
