@@ -44,7 +44,8 @@ def test_through_kf_router_in_client_mode(procs, tiny_ckpt, tmp_path):
     server = procs("kf-serve", "--ckpt", tiny_ckpt(ENV_ID), "--mode", "client", "--connect", ep)
     server.wait_for("kf-serve: serving")
     client = procs("kf-client", "--env", ENV_ID, "--episodes", "1", "--max-steps", STEPS, "--mode", "client",
-                   "--connect", ep, "--key", "kf/tiny-test", "--json", tmp_path / "r.json", "--no-progress")
+                   "--connect", ep, "--key", "kf/tiny-test", "--json", tmp_path / "r.json", "--no-progress",
+                   "--busy-poll")  # the polling reply wait, through a real process and the router
     assert client.wait(180) == 0, client.output
     check_summary(tmp_path / "r.json", episodes=1)
 
