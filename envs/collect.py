@@ -9,6 +9,16 @@ episodes at its horizon, or at the first success for envs that terminate on succ
 Each stored step pairs the observation seen with the action the expert took from it. The file is
 written atomically (see envs/replay_buffer.py).
 
+``--action-noise SIGMA`` (DART, Laskey et al. 2017): the env executes the expert's action plus
+Gaussian noise of SIGMA times each dimension's half range (clipped to the action space), while the
+stored label stays the expert's clean action. The states drift off the expert's path the way a
+learned policy's do, and the labels say how the expert gets back: demonstrations of recovery, which
+plain demos lack (a policy trained on them compounds its small errors in closed loop). The noise is
+seeded by the attempt's seed. Default 0 (plain demos). ``--noise-dims A:B`` perturbs only action
+dimensions A..B-1 (dexart-bucket: ``0:3``, the base slides; noise on the curled fingers loosens the
+hook: the expert solved 10/12 with 0.01 on every dimension, 11/12 with 0.03 on the base, 1/15 with
+0.04 on every dimension).
+
     kf-collect --env dexart-bucket --episodes 100 --out data/bucket.zarr [--seed 0]
                [--instances seen|unseen] [--image] [--max-attempts N] [--overwrite]
 """
@@ -46,6 +56,8 @@ class CollectSummary:
     seed: int
     instances: str | None
     image: bool
+    action_noise: float = 0.0  # DART: executed = expert + noise * half range; stored = expert
+    noise_dims: str | None = None  # "A:B": only these action dimensions are perturbed (default all)
 
 
 def env_kwargs(env_id: str, instances: str = "seen", image: bool = False) -> dict[str, Any]:
@@ -62,8 +74,28 @@ def env_kwargs(env_id: str, instances: str = "seen", image: bool = False) -> dic
     return kwargs
 
 
-def run_episode(env, expert, seed: int, image: bool) -> tuple[dict[str, np.ndarray], bool]:
-    """One expert episode from ``reset(seed=seed)``; returns the step arrays and its success."""
+def parse_dims(spec: str | None, n: int) -> slice:
+    """'A:B' -> slice(A, B) over n action dimensions (None: all), with a clear error otherwise."""
+    if spec is None:
+        return slice(0, n)
+    try:
+        a, b = (int(x) for x in spec.split(":"))
+    except ValueError:
+        raise ValueError(f"noise dims must be 'A:B' (e.g. 0:3), got {spec!r}") from None
+    if not 0 <= a < b <= n:
+        raise ValueError(f"noise dims {spec!r} must satisfy 0 <= A < B <= {n} (the action dimension)")
+    return slice(a, b)
+
+
+def run_episode(env, expert, seed: int, image: bool, action_noise: float = 0.0,
+                noise_dims: str | None = None) -> tuple[dict[str, np.ndarray], bool]:
+    """One expert episode from ``reset(seed=seed)``; returns the step arrays and its success.
+    With ``action_noise`` > 0 the env executes a perturbed action and the clean one is stored (DART)."""
+    rng = np.random.default_rng(seed)
+    low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
+    scale = np.zeros_like(low)
+    dims = parse_dims(noise_dims, len(low))
+    scale[dims] = np.float32(action_noise) * (high[dims] - low[dims]) / 2
     obs, info = env.reset(seed=seed)
     expert.reset()
     keys = {"state": "agent_pos", "point_cloud": "point_cloud"}
@@ -76,6 +108,8 @@ def run_episode(env, expert, seed: int, image: bool) -> tuple[dict[str, np.ndarr
         for zname, okey in keys.items():
             rows[zname].append(obs[okey])
         rows["action"].append(action)
+        if action_noise > 0:
+            action = np.clip(action + scale * rng.standard_normal(action.shape).astype(np.float32), low, high)
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             success = bool(info.get("success", False))
@@ -94,6 +128,8 @@ def collect(
     overwrite: bool = False,
     progress: bool = True,
     env_options: dict[str, Any] | None = None,
+    action_noise: float = 0.0,
+    noise_dims: str | None = None,
 ) -> dict[str, Any]:
     """Roll the expert of ``env_id`` until ``episodes`` successes are stored in ``out`` (zarr).
 
@@ -111,6 +147,8 @@ def collect(
     check_env_id(env_id)
     if int(episodes) < 1:
         raise ValueError(f"episodes must be >= 1; got {episodes}")
+    if not 0.0 <= float(action_noise) < 1.0:
+        raise ValueError(f"action_noise must be in [0, 1) (a fraction of each action's half range); got {action_noise}")
     cap = int(max_attempts) if max_attempts is not None else 2 * int(episodes) + 10
     if cap < episodes:
         raise ValueError(f"max_attempts ({cap}) must be >= episodes ({episodes})")
@@ -122,6 +160,7 @@ def collect(
 
     env = make_env(env_id, **kwargs)
     try:
+        parse_dims(noise_dims, env.action_space.shape[0])  # a bad --noise-dims fails before any episode
         expert = make_expert(env_id, env, seed)
         space = env.observation_space
         writer = ZarrDemoWriter(
@@ -137,7 +176,7 @@ def collect(
             t0 = time.perf_counter()
             bar = tqdm(total=episodes, desc=f"kf-collect {env_id}", unit="ep", disable=not progress, file=sys.stderr)
             while successes < episodes and attempts < cap:
-                arrays, ok = run_episode(env, expert, seed + attempts, image)
+                arrays, ok = run_episode(env, expert, seed + attempts, image, float(action_noise), noise_dims)
                 attempts += 1
                 steps_total += len(arrays["action"])
                 if ok:
@@ -155,6 +194,7 @@ def collect(
                 expert_success_rate=successes / max(attempts, 1), steps_stored=writer.n_steps,
                 steps_total=steps_total, steps_per_s=steps_total / max(seconds, 1e-9), seconds=seconds,
                 seed=int(seed), instances=kwargs.get("instances"), image=bool(image),
+                action_noise=float(action_noise), noise_dims=noise_dims,
             )
             if successes == 0:
                 raise RuntimeError(
@@ -180,6 +220,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--instances", choices=["seen", "unseen"], default="seen", help="dexart object set")
     p.add_argument("--image", action="store_true", help="also record 84x84 RGB images (data/img)")
     p.add_argument("--max-attempts", type=int, default=None, help="attempt cap (default 2 * episodes + 10)")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="DART: execute the expert's action plus Gaussian noise of SIGMA x each dimension's half "
+                        "range, store the clean action (demonstrations of recovery); default 0")
+    p.add_argument("--noise-dims", default=None, metavar="A:B",
+                   help="with --action-noise: perturb only action dimensions A..B-1 (default all)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
@@ -187,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = collect(
             a.env, a.episodes, a.out, seed=a.seed, instances=a.instances, image=a.image,
             max_attempts=a.max_attempts, overwrite=a.overwrite, progress=not a.no_progress,
+            action_noise=a.action_noise, noise_dims=a.noise_dims,
         )
     except (ValueError, FileExistsError, NotImplementedError, RuntimeError) as e:
         print(f"kf-collect: error: {e}", file=sys.stderr)

@@ -91,6 +91,27 @@ def load_replay_buffer(path: str | Path, keys: list[str] | None = None) -> Repla
     return ReplayBuffer(out, ends)
 
 
+def load_replay_buffers(paths, keys: list[str] | None = None) -> ReplayBuffer:
+    """One buffer of the episodes of several zarr replay buffers, in order (e.g. plain demos and
+    DART demos of the same task). Every file must hold the same arrays with the same per-step shapes."""
+    if isinstance(paths, (str, Path)):
+        return load_replay_buffer(paths, keys)
+    paths = list(paths)
+    if not paths:
+        raise DatasetError("no dataset given")
+    bufs = [load_replay_buffer(p, keys) for p in paths]
+    first = bufs[0]
+    for p, b in zip(paths[1:], bufs[1:]):
+        have = {k: a.shape[1:] for k, a in b.data.items()}
+        want = {k: a.shape[1:] for k, a in first.data.items()}
+        if have != want:
+            raise DatasetError(f"{p} holds {have}, {paths[0]} holds {want}: datasets to combine need the same arrays and shapes")
+    data = {k: np.concatenate([b.data[k] for b in bufs]) for k in first.data}
+    offsets = np.cumsum([0] + [b.n_steps for b in bufs[:-1]])
+    ends = np.concatenate([b.episode_ends + o for b, o in zip(bufs, offsets)])
+    return ReplayBuffer(data, ends)
+
+
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Episode indices for training and validation (at least one of each when n >= 2)."""
     rng = np.random.default_rng(seed)

@@ -27,7 +27,7 @@ import torch.nn as nn
 
 from .checkpoint import CheckpointError, load_train_state, read_train_meta, save_checkpoint, save_train_state
 from .config import ConfigError, Preset, get_preset, override, to_dict
-from .dataset import SequenceSampler, load_replay_buffer, split_episodes
+from .dataset import SequenceSampler, load_replay_buffers, split_episodes
 from .ema import EMA
 from .losses import fused_loss
 from .model import KoopmanFlowNet
@@ -108,7 +108,11 @@ def _write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-def train(data: str | Path, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
+def _data_str(data) -> str:
+    return str(data) if isinstance(data, (str, Path)) else " ".join(str(d) for d in data)
+
+
+def train(data: str | Path | list, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
           seed: int | None = None, device: str = "cpu", overrides: list[str] | None = None, name: str | None = None,
           obs_keys: list[str] | None = None, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) a run; returns the summary written to ``losses.json``."""
@@ -134,7 +138,7 @@ def train(data: str | Path, config: str, out: str | Path, steps: int | None = No
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    buf = load_replay_buffer(data, obs_keys)
+    buf = load_replay_buffers(data, obs_keys)
     obs_spec = buf.obs_spec()
     train_eps, val_eps = split_episodes(buf.n_episodes, tc.val_fraction, tc.seed)
     tr = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
@@ -147,7 +151,7 @@ def train(data: str | Path, config: str, out: str | Path, steps: int | None = No
     ema = EMA(model, tc.ema_max_decay, tc.ema_power)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     run_cfg = {"config": config, "model": to_dict(mc), "train": to_dict(tc), "default_nfe": p.default_nfe,
-               "data": str(data), "obs_spec": obs_spec, "world_size": world}
+               "data": _data_str(data), "obs_spec": obs_spec, "world_size": world}
     history: dict[str, Any] = {"run": run_cfg, "train": [], "val": []}
     start = 0
     if (out / "train_state").exists():
@@ -180,7 +184,7 @@ def train(data: str | Path, config: str, out: str | Path, steps: int | None = No
         if p.default_nfe != 1:
             val[f"val_mse_nfe{p.default_nfe}"] = evaluate(ema.model, va, norm, p.default_nfe, device, tc.seed)
         history["val"].append(val)
-        training = {"steps": step, "config": config, "data": str(data), "seed": tc.seed, "world_size": world,
+        training = {"steps": step, "config": config, "data": _data_str(data), "seed": tc.seed, "world_size": world,
                     "train_episodes": int(len(train_eps)), "val_episodes": int(len(val_eps)), **val}
         save_checkpoint(out / "ckpt", ema.model, norm, obs_spec, name, p.default_nfe, training)
         save_train_state(out, model, ema.model, opt, {"step": step, "ema_step": ema.step, "run": run_cfg,
@@ -241,7 +245,8 @@ def train(data: str | Path, config: str, out: str | Path, steps: int | None = No
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kf-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True, help="zarr replay buffer (DP3/ManiFlow layout), e.g. from kf-collect")
+    ap.add_argument("--data", required=True, nargs="+",
+                    help="zarr replay buffer(s) (DP3/ManiFlow layout), e.g. from kf-collect; several are combined")
     ap.add_argument("--config", default="small", help="tiny | small | small-h16 | paper, optionally :fm | :cfm | :mlp_readout")
     ap.add_argument("--out", required=True, help="run directory (resumed if it holds train_state/)")
     ap.add_argument("--steps", type=int, help="total optimizer steps (default: the config's)")

@@ -136,3 +136,38 @@ def test_killed_collection_leaves_no_complete_looking_file(tmp_path):
         w.add_episode(**_episode(2))
         w.commit()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["killed.zarr"]
+
+
+def test_dart_noise_perturbs_what_runs_and_stores_the_clean_action(tmp_path):
+    from koopmanflow.envs.collect import run_episode
+    from koopmanflow.envs.experts import make_expert
+    from koopmanflow.envs.registry import make_env
+
+    env = make_env("metaworld-reach", horizon=40)
+    try:
+        expert = make_expert("metaworld-reach", env, 3)
+        clean, _ = run_episode(env, expert, 3, False)
+        executed, step = [], env.step
+        env.step = lambda a: (executed.append(np.array(a)), step(a))[1]  # record what the env is given
+        noisy, _ = run_episode(env, expert, 3, False, action_noise=0.2, noise_dims="0:2")
+        env.step = step
+        again, _ = run_episode(env, expert, 3, False, action_noise=0.2, noise_dims="0:2")
+        executed = np.stack(executed)
+        # stored = the expert's action; executed = it plus noise on dims 0 and 1 only
+        assert np.abs(executed[:, :2] - noisy["action"][:, :2]).mean() > 0.05
+        assert np.array_equal(executed[:, 2:], noisy["action"][:, 2:])
+        # the same start; then the executed noise moves the arm off the clean path ...
+        assert np.array_equal(clean["state"][0], noisy["state"][0])
+        assert not np.allclose(clean["state"][5:], noisy["state"][5:])
+        # ... and the noise is seeded by the attempt's seed: the same attempt is the same episode
+        assert np.array_equal(noisy["action"], again["action"]) and np.array_equal(noisy["state"], again["state"])
+        assert np.all(np.abs(noisy["action"]) <= 1.0)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="A:B"):
+        collect("metaworld-reach", 1, tmp_path / "x.zarr", action_noise=0.1, noise_dims="0-3", progress=False)
+    with pytest.raises(ValueError, match="0 <= A < B <= 4"):
+        collect("metaworld-reach", 1, tmp_path / "x.zarr", action_noise=0.1, noise_dims="0:9", progress=False)
+    with pytest.raises(ValueError, match="action_noise"):
+        collect("metaworld-reach", 1, tmp_path / "x.zarr", action_noise=1.5, progress=False)
+    assert not list(tmp_path.iterdir())

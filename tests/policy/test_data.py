@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from koopmanflow.policy.dataset import DatasetError, SequenceSampler, load_replay_buffer, split_episodes
+from koopmanflow.policy.dataset import (DatasetError, SequenceSampler, load_replay_buffer, load_replay_buffers,
+                                        split_episodes)
 from koopmanflow.policy.normalizer import Normalizer
 from koopmanflow.policy.synthetic import write_zarr
 
@@ -25,6 +26,24 @@ def test_reader_maps_dp3_names(buf_path):
     assert set(buf.data) == {"action", "agent_pos", "point_cloud"}
     assert buf.n_episodes == 2 and buf.n_steps == 8 and buf.action_dim == 1
     assert buf.obs_spec()["agent_pos"] == {"shape": [2], "dtype": "float32"}
+
+
+def test_several_buffers_combine_episode_by_episode(tmp_path, buf_path):
+    other = write_zarr(tmp_path / "e.zarr", {"state": np.full((4, 2), -1, np.float32), "action": np.full((4, 1), -1, np.float32),
+                                             "point_cloud": np.zeros((4, 4, 3), np.float32), "episode_ends": np.array([4])})
+    buf = load_replay_buffers([buf_path, other])
+    assert buf.n_episodes == 3 and buf.n_steps == 12 and buf.episode_ends.tolist() == [3, 8, 12]
+    assert buf.episode_bounds(2) == (8, 12) and (buf.data["action"][8:] == -1).all()
+    assert buf.data["action"][:8, 0].tolist() == list(range(8))
+    s = SequenceSampler(buf, np.array([1, 2]), 2, 3)  # each episode pads at its own edges
+    b = s.get(np.array([4, 5]))  # the last step of ep 1, the first of the added ep 2
+    assert b["action"][0, :, 0].tolist() == [7, 7, 7] and (b["action"][1] == -1).all()
+    assert (b["agent_pos"][1] == -1).all()
+    assert load_replay_buffers(buf_path).n_episodes == 2  # one path: as load_replay_buffer
+    wrong = write_zarr(tmp_path / "w.zarr", {"state": np.zeros((4, 3), np.float32), "action": np.zeros((4, 1), np.float32),
+                                             "point_cloud": np.zeros((4, 4, 3), np.float32), "episode_ends": np.array([4])})
+    with pytest.raises(DatasetError, match="same arrays and shapes"):
+        load_replay_buffers([buf_path, wrong])
 
 
 def test_sampler_pads_at_episode_edges(buf_path):
