@@ -1,12 +1,15 @@
 """Batch-1 CPU latency of KoopmanFlow against its baselines, and the DMD Gram form against a naive solve.
 
-    python bench/policy_latency.py [--configs small paper] [--reps 30] [--threads 2]
+    python bench/policy_latency.py [--configs small paper] [--reps 60 60 4] [--threads 1 1 2] [--runs 3]
 
 Per config, in one run (round-robin over the variants, medians, so machine noise hits every variant
 alike; in each round a variant gets one untimed call, then timed ones, so it runs warm as a server would):
   koopmanflow NFE 1, the same backbone without HKFFN (cfm) at NFE 1, fm at NFE 10;
   localized DMD over the chunk in the push-through Gram form vs. the naive d x d closed form.
 Writes results/bench_policy.json with hkffn_overhead_ratio, speedup_vs_fm10, dmd_gram_speedup per config.
+With --runs N the whole measurement repeats N times back to back: every run is kept (with the machine's
+load average before and after it, since this VM is shared), and the headline figures are the run with the
+median speedup_vs_fm10.
 Targets (issue 2): hkffn_overhead_ratio <= 1.25, speedup_vs_fm10 >= 6.
 """
 
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -96,19 +100,37 @@ def bench_config(name: str, reps: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--configs", nargs="+", default=["small", "small-h16", "paper"])
-    ap.add_argument("--reps", type=int, default=30)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--reps", type=int, nargs="+", default=[30], help="rounds: one number, or one per config")
+    ap.add_argument("--threads", type=int, nargs="+", default=[2],
+                    help="torch threads: one number for every config, or one per config")
+    ap.add_argument("--runs", type=int, default=1, help="repeat the whole measurement, keep every run")
     ap.add_argument("--out", default="results/bench_policy.json")
     a = ap.parse_args()
-    torch.set_num_threads(a.threads)
-    res = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": a.threads, "torch": torch.__version__},
-           "configs": {}}
+    def per_config(flag: str, vals: list[int]) -> dict[str, int]:
+        if len(vals) not in (1, len(a.configs)):
+            ap.error(f"{flag} takes one number or one per config ({len(a.configs)}), got {len(vals)}")
+        return dict(zip(a.configs, vals * len(a.configs) if len(vals) == 1 else vals))
+
+    threads, reps = per_config("--threads", a.threads), per_config("--reps", a.reps)
+    res = {"machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "threads": threads,
+                       "reps": reps, "torch": torch.__version__}, "configs": {}}
     for c in a.configs:
-        print(f"[bench_policy] {c} ...", flush=True)
-        r = bench_config(c, a.reps)
-        res["configs"][c] = r
-        print(f"  {json.dumps({k: r[k] for k in ('hkffn_overhead_ratio', 'speedup_vs_fm10', 'dmd_gram_speedup')})} "
-              f"median ms {r['median_ms']}", flush=True)
+        torch.set_num_threads(threads[c])
+        runs = []
+        for i in range(a.runs):
+            print(f"[bench_policy] {c} run {i + 1}/{a.runs} ...", flush=True)
+            load0 = os.getloadavg()
+            r = bench_config(c, reps[c])
+            r["loadavg_1min"] = [round(load0[0], 2), round(os.getloadavg()[0], 2)]  # before, after
+            runs.append(r)
+            print(f"  {json.dumps({k: r[k] for k in ('hkffn_overhead_ratio', 'speedup_vs_fm10', 'dmd_gram_speedup')})} "
+                  f"median ms {r['median_ms']} load {r['loadavg_1min']}", flush=True)
+        order = sorted(range(len(runs)), key=lambda j: runs[j]["speedup_vs_fm10"])
+        head = dict(runs[order[len(order) // 2]])
+        if len(runs) > 1:
+            head["runs"] = [{k: r[k] for k in ("hkffn_overhead_ratio", "speedup_vs_fm10", "dmd_gram_speedup",
+                                                "median_ms", "loadavg_1min")} for r in runs]
+        res["configs"][c] = head
     res["targets"] = {"hkffn_overhead_ratio": "<= 1.25", "speedup_vs_fm10": ">= 6"}
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)

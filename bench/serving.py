@@ -9,6 +9,10 @@ Two processes on loopback, one Zenoh session each, the same transport settings f
   busy:     PolicyClient(busy_poll=True).act to the same replica (polls for the reply, no sleeping
             thread to wake), and raw_busy, the bare queryable's reply polled for the same way;
   zero:     the same through a policy with an instant infer (our code's cost without the model's idle gap);
+  spin:     a second server process, started after the first one stopped, whose only replica runs
+            PolicyServer(busy_poll=True) (its worker polls the queue instead of sleeping on it: it keeps
+            a core busy, so it gets the machine alone); a polling client against it, and the raw
+            query again in the same rounds (overhead_spin_*: both sides polling, the lowest we get);
   gap:      the bare queryable after sleeping the model's median time, minus that sleep (the floor for a
             request with a model-long gap: threads that slept get woken on a shared CPU);
   batching: 16 threads (one PolicyClient / querier each) for a fixed time, batching on vs off;
@@ -120,6 +124,15 @@ def run_server(args) -> None:
     raw_gap = session.declare_queryable(GAP_KEY, echo_gap)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    if args.spin_only:  # one replica whose worker polls its queue (it keeps a core busy)
+        spin = PolicyServer(policy, session, ServerConfig(name="bench-spin", max_batch=16, busy_poll=True)).start()
+        print(f"READY {md.num_params} {md.horizon} {len(reply)}", flush=True)
+        stop.wait()
+        spin.stop()
+        raw.undeclare()
+        raw_gap.undeclare()
+        session.close()
+        return
     on = PolicyServer(policy, session, ServerConfig(name="bench-b16", max_batch=16)).start()
     off = PolicyServer(policy, session, ServerConfig(name="bench-b1", max_batch=1)).start()
     zero = PolicyServer(ZeroPolicy(md), session, ServerConfig(name="bench-zero", max_batch=16)).start()
@@ -195,6 +208,70 @@ def throughput(session, key: str, obs, seconds: float, threads: int = 16) -> tup
     return sum(counts) / elapsed, batches
 
 
+def start_server(args, ckpt, ep: str, tmp: Path, spin_only: bool = False):
+    """The bench's server process; returns it and (num_params, horizon, reply_bytes) once it is ready."""
+    cmd = [sys.executable, __file__, "--role", "server", "--ckpt", str(ckpt), "--listen", ep,
+           "--threads", str(args.threads), "--rerun-dir", str(tmp)] + (["--low-latency"] if args.low_latency else [])
+    if spin_only:
+        cmd.append("--spin-only")
+    server = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    line = server.stdout.readline()
+    if not line.startswith("READY"):
+        stop_server(server)
+        raise RuntimeError(f"bench server did not start: {line!r}")
+    return server, tuple(map(int, line.split()[1:]))
+
+
+def stop_server(server) -> str:
+    server.send_signal(signal.SIGTERM)
+    try:
+        rest, _ = server.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        server.kill()
+        rest = ""
+    return rest or ""
+
+
+def measure_spin(args, ckpt, tmp: Path) -> dict:
+    """Both sides polling: PolicyServer(busy_poll=True) in a fresh server process (alone on the machine,
+    since its worker keeps a core busy) and PolicyClient(busy_poll=True); the raw query in the same rounds."""
+    from koopmanflow.client import PolicyClient
+    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol import ActRequest, encode
+
+    ep = free_endpoint()
+    server, _ = start_server(args, ckpt, ep, tmp, spin_only=True)
+    try:
+        session = open_session(settings(args, False, ep))
+        c = PolicyClient.connect("kf/bench-spin", session=session, timeout=10.0, busy_poll=True)
+        md = c.metadata
+        rng = np.random.default_rng(0)
+        obs = {"agent_pos": rng.standard_normal((md.n_obs_steps, S)).astype(np.float32),
+               "point_cloud": rng.standard_normal((md.n_obs_steps, P, 3)).astype(np.float32)}
+        raw_payload = encode(ActRequest(id=123456, obs=obs, episode="e", step=0))
+        raw_q = session.declare_querier(RAW_KEY, timeout=10.0)
+        for _ in range(200):
+            c.act(obs)
+        raw, spin = [], []
+        rounds, per = 10, max(1, args.n // 20)
+        for _ in range(rounds):
+            for _ in range(per):
+                t = time.perf_counter()
+                for r in raw_q.get(payload=raw_payload):
+                    r.ok.payload.to_bytes()
+                raw.append((time.perf_counter() - t) * 1e3)
+            for i in range(per):
+                ch = c.act(obs, step=i)
+                spin.append(ch.rtt_ms - ch.infer_ms)
+        c.close()
+        session.close()
+    finally:
+        stop_server(server)
+    return {"overhead_spin_p50_ms": pct(spin, 50), "overhead_spin_p90_ms": pct(spin, 90),
+            "overhead_spin_p99_ms": pct(spin, 99), "raw_zenoh_spin_phase_p50_ms": pct(raw, 50),
+            "requests_spin_path": len(spin)}
+
+
 def run_client(args) -> dict:
     from koopmanflow.client import PolicyClient
     from koopmanflow.client.session import open_session
@@ -206,14 +283,8 @@ def run_client(args) -> dict:
     ckpt = make_random_checkpoint(tmp / "small", obs_spec=obs_spec(), action_dim=A, config=args.config,
                                   name="bench", seed=0)
     ep = free_endpoint()
-    cmd = [sys.executable, __file__, "--role", "server", "--ckpt", str(ckpt), "--listen", ep,
-           "--threads", str(args.threads), "--rerun-dir", str(tmp)] + (["--low-latency"] if args.low_latency else [])
-    server = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    server, (num_params, horizon, reply_bytes) = start_server(args, ckpt, ep, tmp)
     try:
-        line = server.stdout.readline()
-        if not line.startswith("READY"):
-            raise RuntimeError(f"bench server did not start: {line!r}")
-        num_params, horizon, reply_bytes = map(int, line.split()[1:])
         session = open_session(settings(args, False, ep))
         client = PolicyClient.connect("kf/bench-b16", session=session, timeout=10.0)
         md = client.metadata
@@ -285,12 +356,8 @@ def run_client(args) -> dict:
         thr_off, b_off = throughput(session, "kf/bench-b1", obs, args.seconds)
         session.close()
     finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            rest, _ = server.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            rest = ""
+        rest = stop_server(server)
+    spin_res = measure_spin(args, ckpt, tmp)
     rerun_info = next((json.loads(ln[6:]) for ln in (rest or "").splitlines() if ln.startswith("RERUN ")), {})
     for f in tmp.glob("bench*.rrd"):  # the recording only had to be written
         f.unlink()
@@ -318,6 +385,7 @@ def run_client(args) -> dict:
                   "cpus": os.cpu_count(), "loadavg_1m_before": load_before, "loadavg_1m_after": os.getloadavg()[0], "python": platform.python_version(), "machine": platform.machine(),
                   "batching_threads": 16, "batching_seconds": args.seconds},
     }
+    res.update(spin_res)
     res["overhead_p50_over_raw"] = res["overhead_p50_ms"] / res["raw_zenoh_p50_ms"]
     res["overhead_p50_over_raw_after_gap"] = res["overhead_p50_ms"] / res["raw_zenoh_after_gap_p50_ms"]
     res["overhead_zero_model_p50_over_raw"] = res["overhead_zero_model_p50_ms"] / res["raw_zenoh_p50_ms"]
@@ -329,6 +397,10 @@ def run_client(args) -> dict:
     busy_vals = {"overhead_p50_ms": res["overhead_busy_poll_p50_ms"], "overhead_p99_ms": res["overhead_busy_poll_p99_ms"],
                  "overhead_p50_over_raw": res["overhead_busy_poll_p50_ms"] / res["raw_zenoh_p50_ms"]}
     res["targets_busy_poll"] = {k: {"target": TARGETS[k], "value": v, "met": v <= TARGETS[k]} for k, v in busy_vals.items()}
+    # and for both sides polling (kf-serve --busy-poll, kf-client --busy-poll), against its own phase's raw floor
+    spin_vals = {"overhead_p50_ms": res["overhead_spin_p50_ms"], "overhead_p99_ms": res["overhead_spin_p99_ms"],
+                 "overhead_p50_over_raw": res["overhead_spin_p50_ms"] / res["raw_zenoh_spin_phase_p50_ms"]}
+    res["targets_spin"] = {k: {"target": TARGETS[k], "value": v, "met": v <= TARGETS[k]} for k, v in spin_vals.items()}
     return res
 
 
@@ -344,6 +416,7 @@ def main(argv=None) -> int:
     ap.add_argument("--ckpt")
     ap.add_argument("--listen")
     ap.add_argument("--rerun-dir")
+    ap.add_argument("--spin-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.role == "server":
         run_server(args)
@@ -353,7 +426,8 @@ def main(argv=None) -> int:
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     for k in ("raw_zenoh_p50_ms", "raw_zenoh_after_gap_p50_ms", "overhead_zero_model_p50_ms", "overhead_p50_ms",
               "overhead_p99_ms", "overhead_p50_over_raw", "overhead_p50_over_raw_after_gap", "raw_zenoh_busy_poll_p50_ms",
-              "overhead_busy_poll_p50_ms", "overhead_busy_poll_p99_ms", "infer_p50_ms",
+              "overhead_busy_poll_p50_ms", "overhead_busy_poll_p99_ms", "raw_zenoh_spin_phase_p50_ms",
+              "overhead_spin_p50_ms", "overhead_spin_p99_ms", "infer_p50_ms",
               "batching_speedup_16", "rerun_off_rtt_p50_ms", "rerun_on_rtt_p50_ms", "rerun_overhead_ratio"):
         print(f"{k:34s} {res[k]:.3f}")
     print("targets:", {k: v["met"] for k, v in res["targets"].items()})

@@ -10,6 +10,7 @@ delay to a lone client. meta and stats are answered from the callback (no model 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -38,6 +39,8 @@ class ServerConfig:
     name: the policy's key chunk (default: the policy's metadata name).
     max_batch: most requests run in one forward pass (1 turns batching off).
     max_queue: queued requests beyond which new ones are refused with `overloaded`.
+    busy_poll: the worker polls its queue (yielding the CPU between polls) instead of sleeping on it,
+        so a request does not wait for the worker to be woken; it keeps a core busy even when idle.
     """
 
     prefix: str = "kf"
@@ -46,6 +49,7 @@ class ServerConfig:
     max_batch: int = 16
     max_queue: int = 256
     limits: Limits = DEFAULT_LIMITS
+    busy_poll: bool = False
 
     def __post_init__(self):
         if self.max_batch < 1:
@@ -162,8 +166,18 @@ class PolicyServer:
             q.reply(self.keys.stats(self.replica), encode_stats(snap))
 
     # ---------------------------------------------------------------- worker
+    def _spin_get(self):
+        get_nowait, yield_ = self._queue.get_nowait, os.sched_yield
+        while True:
+            try:
+                return get_nowait()
+            except queue.Empty:
+                yield_()
+
     def _run(self) -> None:
         get, get_nowait, n_max = self._queue.get, self._queue.get_nowait, self.config.max_batch
+        if self.config.busy_poll:
+            get = self._spin_get
         while True:
             item = get()
             if item is _STOP:

@@ -75,7 +75,8 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
     try:
         server = PolicyServer(policy, session, ServerConfig(prefix=args.prefix, name=args.name,
                                                             replica=args.replica, max_batch=args.max_batch,
-                                                            max_queue=args.max_queue), telemetry=telemetry)
+                                                            max_queue=args.max_queue, busy_poll=args.busy_poll),
+                              telemetry=telemetry)
         with server:
             md = policy.metadata
             where = ", ".join(settings.listen or []) or "zenoh default"
@@ -118,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-queue", type=int, default=256, help="queued requests beyond which it answers overloaded")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config, loaded first")
     ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
+    ap.add_argument("--busy-poll", action="store_true",
+                    help="the worker polls for requests instead of sleeping on its queue: lower latency, one core "
+                         "kept busy even when idle (pair with kf-client --busy-poll; for servers with cores to spare)")
     ap.add_argument("--replica", default=None, help="replica id (default: random)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--rerun", default="off", metavar="MODE",

@@ -72,3 +72,38 @@ def test_first_reply_returns_none_when_the_query_closes_without_one(serve_dummy,
     finally:
         q.undeclare()
         client.close()
+
+
+def test_polling_server_batches_answers_and_stops(serve_dummy):
+    """ServerConfig(busy_poll=True) (kf-serve --busy-poll): the worker polls its queue instead of
+    sleeping on it; replies still match their requests, concurrent requests still batch, and stop()
+    (the stop marker reaches a polling worker too) returns promptly with nothing left unanswered."""
+    server, ep = serve_dummy(DummyPolicy(delay_s=0.01), busy_poll=True, max_batch=8)
+    clients = [_connect(ep, timeout=5.0) for _ in range(6)]
+    errors, batches = [], []
+
+    def run(c):
+        try:
+            for q in range(20):
+                value = c * 1000 + q
+                chunk = clients[c].act(dummy_obs(float(value)), step=q)
+                batches.append(chunk.batch)
+                if chunk.actions[0, 0] != value:
+                    errors.append((c, q, float(chunk.actions[0, 0])))
+        except Exception as e:
+            errors.append((c, repr(e)))
+
+    ts = [threading.Thread(target=run, args=(c,)) for c in range(6)]
+    [t.start() for t in ts]
+    [t.join(60) for t in ts]
+    try:
+        assert not errors, errors[:5]
+        assert len(batches) == 120 and max(batches) > 1, "concurrent requests should share forward passes"
+        assert clients[0].stats()["ok"] == 120
+    finally:
+        for c in clients:
+            c.close()
+    t = time.monotonic()
+    server.stop()
+    assert time.monotonic() - t < 2.0
+    assert not server._worker.is_alive()
