@@ -232,34 +232,42 @@ def stop_server(server) -> str:
     return rest or ""
 
 
+def bench_request(md):
+    """The observation every path sends (fixed seed) and its encoded ActRequest for the raw paths."""
+    from koopmanflow.protocol import ActRequest, encode
+    rng = np.random.default_rng(0)
+    obs = {"agent_pos": rng.standard_normal((md.n_obs_steps, S)).astype(np.float32),
+           "point_cloud": rng.standard_normal((md.n_obs_steps, P, 3)).astype(np.float32)}
+    return obs, encode(ActRequest(id=123456, obs=obs, episode="e", step=0))
+
+
+def raw_rtt_ms(querier, payload: bytes) -> float:
+    """One bare round trip of payload through querier (the reply's bytes are read, as a client would)."""
+    t = time.perf_counter()
+    for r in querier.get(payload=payload):
+        r.ok.payload.to_bytes()
+    return (time.perf_counter() - t) * 1e3
+
+
 def measure_spin(args, ckpt, tmp: Path) -> dict:
     """Both sides polling: PolicyServer(busy_poll=True) in a fresh server process (alone on the machine,
     since its worker keeps a core busy) and PolicyClient(busy_poll=True); the raw query in the same rounds."""
     from koopmanflow.client import PolicyClient
     from koopmanflow.client.session import open_session
-    from koopmanflow.protocol import ActRequest, encode
 
     ep = free_endpoint()
     server, _ = start_server(args, ckpt, ep, tmp, spin_only=True)
     try:
         session = open_session(settings(args, False, ep))
         c = PolicyClient.connect("kf/bench-spin", session=session, timeout=10.0, busy_poll=True)
-        md = c.metadata
-        rng = np.random.default_rng(0)
-        obs = {"agent_pos": rng.standard_normal((md.n_obs_steps, S)).astype(np.float32),
-               "point_cloud": rng.standard_normal((md.n_obs_steps, P, 3)).astype(np.float32)}
-        raw_payload = encode(ActRequest(id=123456, obs=obs, episode="e", step=0))
+        obs, raw_payload = bench_request(c.metadata)
         raw_q = session.declare_querier(RAW_KEY, timeout=10.0)
         for _ in range(200):
             c.act(obs)
         raw, spin = [], []
         rounds, per = 10, max(1, args.n // 20)
         for _ in range(rounds):
-            for _ in range(per):
-                t = time.perf_counter()
-                for r in raw_q.get(payload=raw_payload):
-                    r.ok.payload.to_bytes()
-                raw.append((time.perf_counter() - t) * 1e3)
+            raw += [raw_rtt_ms(raw_q, raw_payload) for _ in range(per)]
             for i in range(per):
                 ch = c.act(obs, step=i)
                 spin.append(ch.rtt_ms - ch.infer_ms)
@@ -276,7 +284,6 @@ def run_client(args) -> dict:
     from koopmanflow.client import PolicyClient
     from koopmanflow.client.session import open_session
     from koopmanflow.policy.runtime import make_random_checkpoint
-    from koopmanflow.protocol import ActRequest, encode
 
     load_before = os.getloadavg()[0]  # other jobs on the machine inflate every latency here: recorded
     tmp = Path(tempfile.mkdtemp(prefix="kf-bench-"))
@@ -288,10 +295,7 @@ def run_client(args) -> dict:
         session = open_session(settings(args, False, ep))
         client = PolicyClient.connect("kf/bench-b16", session=session, timeout=10.0)
         md = client.metadata
-        rng = np.random.default_rng(0)
-        obs = {"agent_pos": rng.standard_normal((md.n_obs_steps, S)).astype(np.float32),
-               "point_cloud": rng.standard_normal((md.n_obs_steps, P, 3)).astype(np.float32)}
-        raw_payload = encode(ActRequest(id=123456, obs=obs, episode="e", step=0))
+        obs, raw_payload = bench_request(md)
         raw_q = session.declare_querier(RAW_KEY, timeout=10.0)
         gap_q = session.declare_querier(GAP_KEY, timeout=10.0)
         gap_floor = []
@@ -311,11 +315,7 @@ def run_client(args) -> dict:
         rounds = 10
         per = max(1, args.n // rounds)
         for _ in range(rounds):
-            for _ in range(per):
-                t = time.perf_counter()
-                for r in raw_q.get(payload=raw_payload):
-                    r.ok.payload.to_bytes()
-                raw.append((time.perf_counter() - t) * 1e3)
+            raw += [raw_rtt_ms(raw_q, raw_payload) for _ in range(per)]
             for i in range(per):
                 ch = client.act(obs, step=i)
                 rtt.append(ch.rtt_ms)

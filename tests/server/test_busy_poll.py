@@ -17,25 +17,33 @@ def _connect(ep, **kw):
     return PolicyClient.connect("kf/dummy", settings=TransportSettings(connect=[ep], listen=[]), busy_poll=True, **kw)
 
 
-def test_busy_poll_clients_get_their_own_replies_under_concurrency(serve_dummy):
-    policy = DummyPolicy(delay_s=0.002)
-    server, ep = serve_dummy(policy)
-    clients = [_connect(ep, timeout=5.0) for _ in range(4)]
-    errors = []
+def _hammer(clients, n: int) -> tuple[list, list[int]]:
+    """Each client (its own thread) sends n requests whose value encodes (client, query); returns the
+    mismatches / exceptions and the batch size of every reply."""
+    errors, batches = [], []
 
     def run(c):
         try:
-            for q in range(50):
+            for q in range(n):
                 value = c * 1000 + q
                 chunk = clients[c].act(dummy_obs(float(value)), step=q)
+                batches.append(chunk.batch)
                 if chunk.actions[0, 0] != value:
                     errors.append((c, q, float(chunk.actions[0, 0])))
         except Exception as e:
             errors.append((c, repr(e)))
 
-    ts = [threading.Thread(target=run, args=(c,)) for c in range(4)]
+    ts = [threading.Thread(target=run, args=(c,)) for c in range(len(clients))]
     [t.start() for t in ts]
     [t.join(60) for t in ts]
+    return errors, batches
+
+
+def test_busy_poll_clients_get_their_own_replies_under_concurrency(serve_dummy):
+    policy = DummyPolicy(delay_s=0.002)
+    server, ep = serve_dummy(policy)
+    clients = [_connect(ep, timeout=5.0) for _ in range(4)]
+    errors, _ = _hammer(clients, 50)
     try:
         assert not errors, errors[:5]
         assert clients[0].stats()["ok"] == 200
@@ -80,22 +88,7 @@ def test_polling_server_batches_answers_and_stops(serve_dummy):
     (the stop marker reaches a polling worker too) returns promptly with nothing left unanswered."""
     server, ep = serve_dummy(DummyPolicy(delay_s=0.01), busy_poll=True, max_batch=8)
     clients = [_connect(ep, timeout=5.0) for _ in range(6)]
-    errors, batches = [], []
-
-    def run(c):
-        try:
-            for q in range(20):
-                value = c * 1000 + q
-                chunk = clients[c].act(dummy_obs(float(value)), step=q)
-                batches.append(chunk.batch)
-                if chunk.actions[0, 0] != value:
-                    errors.append((c, q, float(chunk.actions[0, 0])))
-        except Exception as e:
-            errors.append((c, repr(e)))
-
-    ts = [threading.Thread(target=run, args=(c,)) for c in range(6)]
-    [t.start() for t in ts]
-    [t.join(60) for t in ts]
+    errors, batches = _hammer(clients, 20)
     try:
         assert not errors, errors[:5]
         assert len(batches) == 120 and max(batches) > 1, "concurrent requests should share forward passes"
