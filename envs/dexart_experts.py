@@ -40,6 +40,21 @@ class _Scripted:
         m = self.env.model
         self.names = [m.actuator(i).name for i in range(m.nu)]
         self.t = 0
+        self._last: np.ndarray | None = None
+
+    def command(self, t: int) -> np.ndarray:
+        """A copy of the expert's own last command (at t = 0: the env's ctrl after reset), which each
+        act() edits. Not the env's current ctrl: under DART (kf-collect --action-noise) the env ran a
+        perturbed action, and reading it back would carry the noise into the stored clean action of
+        every actuator the expert leaves alone (a random walk over the episode)."""
+        if t == 0 or self._last is None:
+            self._last = self.env.data.ctrl.copy()
+        return self._last.copy()
+
+    def commit(self, ctrl: np.ndarray) -> np.ndarray:
+        """Remember ``ctrl`` as the expert's command and return it as an action."""
+        self._last = ctrl.copy()
+        return self.env.action_for_ctrl(ctrl)
 
     def _a(self, name: str) -> int:
         return self.names.index(name)
@@ -125,7 +140,7 @@ class BucketExpert(_Scripted):
     def act(self, obs: dict) -> np.ndarray:
         env, t, e = self.env, self.t, self.ends
         self.t += 1
-        ctrl = env.data.ctrl.copy()
+        ctrl = self.command(t)
         # hook posture throughout (curled while approaching, from the first steps)
         curl = _smooth(t / 20)
         # thumb tucked under the palm, clear of the bail's arms
@@ -166,7 +181,7 @@ class BucketExpert(_Scripted):
             base = self.base_for(goal, self.HOLLOW)
         ctrl[:3] = base
         ctrl[3:6] = 0.0
-        return env.action_for_ctrl(ctrl)
+        return self.commit(ctrl)
 
 
 def _lerp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
@@ -198,7 +213,7 @@ class LidExpert(_Scripted):
         env, t, e, p = self.env, self.t, self.ends, self.params
         self.t += 1
         d = env.data
-        ctrl = d.ctrl.copy()
+        ctrl = self.command(t)
         self.finger_ctrl(ctrl, 0.0, 0.0, 0.0, thumb=(0.0, 0.0, 0.0, 0.0, 0.0))
         lid = d.body("lid")
         rot = lid.xmat.reshape(3, 3)
@@ -239,7 +254,7 @@ class LidExpert(_Scripted):
             base = self.base_for(goal, off)
         ctrl[:3] = base
         ctrl[3:6] = 0.0
-        return env.action_for_ctrl(ctrl)
+        return self.commit(ctrl)
 
 
 class FaucetExpert(_Scripted):
@@ -262,7 +277,7 @@ class FaucetExpert(_Scripted):
         env, t, e, p = self.env, self.t, self.ends, self.params
         self.t += 1
         d = env.data
-        ctrl = d.ctrl.copy()
+        ctrl = self.command(t)
         bend = _smooth(t / 20)
         self.finger_ctrl(ctrl, 1.0 * bend, 0.0, 0.0, thumb=(0.0, 0.0, 0.0, 0.0, 0.0))
         lever = d.body("lever")
@@ -295,7 +310,7 @@ class FaucetExpert(_Scripted):
             base = self.base_for(push_point(self.theta_end) + (0, -0.04 * sm, 0.05 * sm), off)
         ctrl[:3] = base
         ctrl[3:6] = 0.0
-        return env.action_for_ctrl(ctrl)
+        return self.commit(ctrl)
 
 
 _EXPERTS = {"bucket": BucketExpert, "laptop": LidExpert, "toilet": LidExpert, "faucet": FaucetExpert}

@@ -171,3 +171,26 @@ def test_dart_noise_perturbs_what_runs_and_stores_the_clean_action(tmp_path):
     with pytest.raises(ValueError, match="action_noise"):
         collect("metaworld-reach", 1, tmp_path / "x.zarr", action_noise=1.5, progress=False)
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("env_id", ["dexart-bucket", "dexart-laptop", "dexart-faucet"])
+def test_dart_on_every_dimension_keeps_the_stored_action_clean(env_id):
+    """The dexart experts edit their own last command, not the env's ctrl: with noise on every
+    dimension, the stored action of an actuator the expert never moves stays what it is in a clean
+    episode (reading the perturbed ctrl back had made it a random walk) and the moved ones differ
+    from the clean episode only through the state they react to."""
+    from koopmanflow.envs.collect import run_episode
+    from koopmanflow.envs.experts import make_expert
+    from koopmanflow.envs.registry import make_env
+
+    env = make_env(env_id)
+    try:
+        expert = make_expert(env_id, env, 5)
+        clean, _ = run_episode(env, expert, 5, False)
+        noisy, _ = run_episode(env, expert, 5, False, action_noise=0.05)
+    finally:
+        env.close()
+    idle = np.ptp(clean["action"], axis=0) == 0  # actuators the expert holds still
+    assert idle.any() and not idle.all()
+    np.testing.assert_array_equal(noisy["action"][:, idle], clean["action"][:, idle])
+    assert not np.allclose(noisy["state"], clean["state"])  # the noise did move the hand
