@@ -2,7 +2,10 @@
 
 Per-dimension for ``action`` and ``agent_pos``; per-axis (x, y, z over all points) for
 ``point_cloud``; images are mapped from uint8 to [0, 1] with no fitting; ``lang`` passes through.
-A dimension with (almost) no range maps to 0 and back to its constant value.
+A dimension with (almost) no range (e.g. an actuator the demonstrations never move) maps to 0, and
+back to exactly its constant value whatever the network says there: an action dimension held still
+in every demonstration is held still by the policy too (the network's residual error on it, ~0.05 of
+the actuator's half range after training, used to pass straight into the command).
 """
 
 from __future__ import annotations
@@ -34,7 +37,8 @@ class Normalizer:
             stats[k] = {"min": flat.min(0).tolist(), "max": flat.max(0).tolist()}
         return cls(stats)
 
-    def _scale(self, key: str, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    def _tables(self, key: str, device) -> tuple[torch.Tensor, ...]:
+        """(scale, offset) of x -> x * scale + offset and (inv, base) of y -> y * inv + base, float64."""
         ck = (key, str(device))
         if ck not in self._t:
             lo = torch.tensor(self.stats[key]["min"], dtype=torch.float64)
@@ -43,8 +47,13 @@ class Normalizer:
             ok = rng > 1e-6
             scale = torch.where(ok, 2.0 / torch.where(ok, rng, torch.ones_like(rng)), torch.ones_like(rng))
             offset = torch.where(ok, -1.0 - lo * scale, -lo)
-            self._t[ck] = (scale.to(device), offset.to(device))
-        s, o = self._t[ck]
+            inv = torch.where(ok, 1.0 / scale, torch.zeros_like(rng))  # a constant dimension ignores y
+            base = torch.where(ok, -offset / scale, lo)
+            self._t[ck] = tuple(t.to(device) for t in (scale, offset, inv, base))
+        return self._t[ck]
+
+    def _scale(self, key: str, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        s, o = self._tables(key, device)[:2]
         return s.to(dtype), o.to(dtype)
 
     def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
@@ -58,8 +67,8 @@ class Normalizer:
     def unnormalize(self, key: str, y: torch.Tensor) -> torch.Tensor:
         if key not in self.stats:
             return y
-        s, o = self._scale(key, y.device, torch.float32)
-        return (y - o) / s
+        inv, base = self._tables(key, y.device)[2:]
+        return y * inv.to(torch.float32) + base.to(torch.float32)
 
     def normalize_obs(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return {k: self.normalize(k, v) for k, v in obs.items()}

@@ -87,6 +87,10 @@ def test_normalizer_roundtrip_and_range():
     assert float(y[:, :2].min()) == pytest.approx(-1, abs=1e-5) and float(y[:, :2].max()) == pytest.approx(1, abs=1e-5)
     assert torch.all(y[:, 2] == 0)
     assert torch.allclose(n.unnormalize("action", y), torch.from_numpy(a), atol=1e-5)
+    # whatever the network says on a constant dimension, the action there is the constant
+    out = n.unnormalize("action", y + 0.3 * torch.randn_like(y))
+    assert torch.all(out[:, 2] == 4.0)
+    assert not torch.allclose(out[:, :2], torch.from_numpy(a[:, :2]), atol=1e-2)
     n2 = Normalizer.from_dict(n.to_dict())
     assert torch.allclose(n2.normalize("action", torch.from_numpy(a)), y)
     img = torch.full((2, 84, 84, 3), 255, dtype=torch.uint8)
