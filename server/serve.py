@@ -35,6 +35,7 @@ class ServeArgs:
     max_queue: int = 256
     zenoh_config: str | None = None
     low_latency: bool = False
+    busy_poll: bool = False  # the worker polls its queue (one core kept busy)
     replica: str | None = None
     threads: int | None = None
     rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (client/telemetry.py)
@@ -84,7 +85,7 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
             print(f"kf-serve: serving {md.name!r} ({md.num_params / 1e6:.2f}M params, T={md.horizon}, "
                   f"A={md.action_dim}, nfe {md.default_nfe}, {args.device}) on {server.act_key} | "
                   f"{settings.mode} listening on {where}{via} | max-batch {args.max_batch} | "
-                  f"replica {server.replica}", flush=True)
+                  f"{'busy-poll worker | ' if args.busy_poll else ''}replica {server.replica}", flush=True)
             if on_ready is not None:
                 on_ready(server)
             stop.wait()
@@ -137,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     args = ServeArgs(ckpt=a.ckpt, name=a.name, prefix=a.prefix, listen=a.listen or [], connect=a.connect or [],
                      mode=a.mode, device=a.device, nfe=a.nfe, max_batch=a.max_batch, max_queue=a.max_queue,
-                     zenoh_config=a.zenoh_config, low_latency=a.low_latency, replica=a.replica,
+                     zenoh_config=a.zenoh_config, low_latency=a.low_latency, busy_poll=a.busy_poll, replica=a.replica,
                      threads=a.threads, rerun=a.rerun, rerun_web_port=a.rerun_web_port)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -41,8 +41,10 @@ def test_through_kf_router_in_client_mode(procs, tiny_ckpt, tmp_path):
     ep = endpoint()
     router = procs("kf-router", "--listen", ep)
     router.wait_for("kf-router: routing")
-    server = procs("kf-serve", "--ckpt", tiny_ckpt(ENV_ID), "--mode", "client", "--connect", ep)
+    server = procs("kf-serve", "--ckpt", tiny_ckpt(ENV_ID), "--mode", "client", "--connect", ep,
+                   "--busy-poll")  # the polling worker, in a real process
     server.wait_for("kf-serve: serving")
+    assert "busy-poll worker" in server.output
     client = procs("kf-client", "--env", ENV_ID, "--episodes", "1", "--max-steps", STEPS, "--mode", "client",
                    "--connect", ep, "--key", "kf/tiny-test", "--json", tmp_path / "r.json", "--no-progress",
                    "--busy-poll")  # the polling reply wait, through a real process and the router
