@@ -246,16 +246,22 @@ def analyze(paths, *, alpha: float | None = None, window: int = 2) -> tuple[dict
     recs = read_recordings(paths)
     if not recs:
         raise ValueError(f"no recordings in {', '.join(map(str, paths))}")
-    per, all_eps, alphas = {}, [], {}
+    per, all_eps, alphas, skipped = {}, [], {}, {}
     for rid, rec in recs.items():
         if "energy/v_inv" not in rec and "action/executed" not in rec:
             continue  # not a koopmanflow recording
         a = alpha if alpha is not None else (recording_alpha(rec) or DEFAULT_ALPHA)
-        eps = episodes_of(rid, rec, a, window)
+        try:
+            eps = episodes_of(rid, rec, a, window)
+        except ValueError as e:  # one side of this session only (e.g. server.*.rrd of other sessions)
+            skipped[rid] = str(e)
+            continue
         alphas[rid] = a
         per[rid] = {"alpha": a, **_numbers(eps)}
         all_eps += eps
     if not per:
+        if skipped:
+            raise ValueError(next(iter(skipped.values())))
         raise ValueError("none of the recordings holds koopmanflow telemetry (energy/v_inv, action/executed)")
     res = {"files": [str(p) for p in paths], "window": window,
            "definitions": {"indicator": f"1 within +-{window} control steps of an env event",
@@ -264,6 +270,8 @@ def analyze(paths, *, alpha: float | None = None, window: int = 2) -> tuple[dict
                            "corr_naive_highpass": "Pearson r of the naive high-pass energy of the executed actions "
                                                   "(RFFT per episode, alpha of the energy dropped) with the indicator"},
            **_numbers(all_eps), "recordings": per}
+    if skipped:  # analysed what is whole; say what was left out and why
+        res["skipped_recordings"] = skipped
     return res, all_eps
 
 
@@ -322,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"kf-analyze: {res['steps']} steps, {res['episodes']} episode(s), {res['events']} event(s) in "
           f"{len(res['recordings'])} recording(s): Event/Away v_inv {_fmt(res['event_away_ratio_v_inv'])}x, "
           f"corr v_var {_fmt(res['corr_v_var'])} vs naive high-pass {_fmt(res['corr_naive_highpass'])}")
+    for rid in res.get("skipped_recordings", {}):
+        print(f"kf-analyze: left out recording {rid}: only one side of it was given", file=sys.stderr)
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(res, indent=2) + "\n")

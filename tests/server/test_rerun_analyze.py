@@ -92,6 +92,21 @@ def test_cli_writes_json_and_png(session, tmp_path, capsys):
     assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_a_one_sided_recording_is_left_out_not_fatal(session, tmp_path, capsys, monkeypatch):
+    """server.*.rrd may hold other sessions than the client files given: those are left out (and
+    named), the whole ones analysed."""
+    meta = PolicyMetadata(name="synthetic", obs_spec={"agent_pos": ArraySpec((2,))}, action_dim=A, horizon=T,
+                          n_action_steps=EVERY, extra={"model": {"alpha": 0.85}})
+    other = ServerTelemetry(f"save:{tmp_path}/srv.rrd", meta)
+    other.chunk("other", "r", 0, np.ones(T), np.ones(T), 1, 1, 0.1, 1.0, 1.2)
+    other.close()
+    assert main([str(p) for p in session] + [str(tmp_path / "srv.other.rrd")]) == 0
+    cap = capsys.readouterr()
+    assert "Event/Away v_inv 2.000x" in cap.out and "left out recording other" in cap.err
+    res, _ = analyze(session + [tmp_path / "srv.other.rrd"])
+    assert list(res["skipped_recordings"]) == ["other"] and list(res["recordings"]) == ["synth"]
+
+
 def test_cli_says_which_file_is_missing(session, capsys):
     assert main([str(session[1])]) == 2  # the server file alone: no actions, no events
     err = capsys.readouterr().err
