@@ -12,7 +12,8 @@ Two processes on loopback, one Zenoh session each, the same transport settings f
   spin:     a second server process, started after the first one stopped, whose only replica runs
             PolicyServer(busy_poll=True) (its worker polls the queue instead of sleeping on it: it keeps
             a core busy, so it gets the machine alone); a polling client against it, and the raw
-            query again in the same rounds (overhead_spin_*: both sides polling, the lowest we get);
+            (blocking) raw query again in the same rounds (overhead_spin_*: both sides polling, the
+            lowest we get; half as many requests as the other paths, since the phase runs alone);
   gap:      the bare queryable after sleeping the model's median time, minus that sleep (the floor for a
             request with a model-long gap: threads that slept get woken on a shared CPU);
   batching: 16 threads (one PolicyClient / querier each) for a fixed time, batching on vs off;
@@ -265,7 +266,7 @@ def measure_spin(args, ckpt, tmp: Path) -> dict:
         for _ in range(200):
             c.act(obs)
         raw, spin = [], []
-        rounds, per = 10, max(1, args.n // 20)
+        rounds, per = 10, max(1, args.n // 20)  # n / 2 requests: this phase runs after all the others
         for _ in range(rounds):
             raw += [raw_rtt_ms(raw_q, raw_payload) for _ in range(per)]
             for i in range(per):

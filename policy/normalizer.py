@@ -4,7 +4,7 @@ Per-dimension for ``action`` and ``agent_pos``; per-axis (x, y, z over all point
 ``point_cloud``; images are mapped from uint8 to [0, 1] with no fitting; ``lang`` passes through.
 A dimension with (almost) no range (e.g. an actuator the demonstrations never move) maps to 0, and
 back to exactly its constant value whatever the network says there: an action dimension held still
-in every demonstration is held still by the policy too (the network's residual error on it, ~0.05 of
+in every demonstration is held still by the policy too (the network's residual error on it, 0.05-0.2 of
 the actuator's half range after training, used to pass straight into the command).
 """
 
