@@ -22,27 +22,27 @@ import numpy as np
 
 
 def approach_end(make_env, seeds, steps, policy=None):
+    """Base position (agent_pos[:3]) after ``steps`` control steps from each seed's reset, driven by
+    the scripted expert (policy None) or by the policy through the same executor as kf-client."""
     from koopmanflow.client.gym_wrapper import PolicyEnv
     from koopmanflow.client.inprocess import InProcessSource
     from koopmanflow.envs.experts import make_expert
 
     env = make_env("dexart-bucket", instances="seen")
+    penv = None if policy is None else PolicyEnv(env, InProcessSource(policy))
     out = []
-    if policy is None:
-        for seed in seeds:
+    for seed in seeds:
+        if penv is None:
             obs, _ = env.reset(seed=seed)
             ex = make_expert("dexart-bucket", env, seed)
             ex.reset()
-            for _ in range(steps):
-                obs, *_ = env.step(ex.act(obs))
-            out.append(obs["agent_pos"][:3].copy())
-    else:
-        penv = PolicyEnv(env, InProcessSource(policy))
-        for seed in seeds:
+            step = lambda obs: env.step(ex.act(obs))  # noqa: E731
+        else:
             obs, _ = penv.reset(seed=seed)
-            for _ in range(steps):
-                obs, *_ = penv.step()
-            out.append(obs["agent_pos"][:3].copy())
+            step = lambda obs: penv.step()  # noqa: E731
+        for _ in range(steps):
+            obs, *_ = step(obs)
+        out.append(obs["agent_pos"][:3].copy())
     env.close()
     return np.array(out)
 
@@ -73,8 +73,11 @@ def main() -> int:
              "corr_with_expert": [round(float(np.corrcoef(P[:, d], expert[:, d])[0, 1]), 3) for d in range(3)],
              "policy_base_std_m": P.std(0).round(4).tolist()}
         if a.episodes:
-            s = run_episodes(make_env("dexart-bucket", instances="seen"), InProcessSource(pol), episodes=a.episodes,
-                             seed=a.seed, env_id="dexart-bucket")
+            env = make_env("dexart-bucket", instances="seen")
+            try:
+                s = run_episodes(env, InProcessSource(pol), episodes=a.episodes, seed=a.seed, env_id="dexart-bucket")
+            finally:
+                env.close()
             r.update(success_rate=s.success_rate, ever_success_rate=s.ever_success_rate, episodes=a.episodes)
         r["seconds"] = round(time.time() - t, 1)
         res["checkpoints"][ck] = r

@@ -125,28 +125,24 @@ def run_server(args) -> None:
     raw_gap = session.declare_queryable(GAP_KEY, echo_gap)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    tel = None
     if args.spin_only:  # one replica whose worker polls its queue (it keeps a core busy)
-        spin = PolicyServer(policy, session, ServerConfig(name="bench-spin", max_batch=16, busy_poll=True)).start()
-        print(f"READY {md.num_params} {md.horizon} {len(reply)}", flush=True)
-        stop.wait()
-        spin.stop()
-        raw.undeclare()
-        raw_gap.undeclare()
-        session.close()
-        return
-    on = PolicyServer(policy, session, ServerConfig(name="bench-b16", max_batch=16)).start()
-    off = PolicyServer(policy, session, ServerConfig(name="bench-b1", max_batch=1)).start()
-    zero = PolicyServer(ZeroPolicy(md), session, ServerConfig(name="bench-zero", max_batch=16)).start()
-    from koopmanflow.server.telemetry import ServerTelemetry
-    tel = ServerTelemetry(f"save:{args.rerun_dir}/bench.rrd", md)
-    logged = PolicyServer(policy, session, ServerConfig(name="bench-rr", max_batch=16), telemetry=tel).start()
+        servers = [PolicyServer(policy, session, ServerConfig(name="bench-spin", max_batch=16, busy_poll=True))]
+    else:
+        from koopmanflow.server.telemetry import ServerTelemetry
+        tel = ServerTelemetry(f"save:{args.rerun_dir}/bench.rrd", md)
+        servers = [PolicyServer(policy, session, ServerConfig(name="bench-b16", max_batch=16)),
+                   PolicyServer(policy, session, ServerConfig(name="bench-b1", max_batch=1)),
+                   PolicyServer(ZeroPolicy(md), session, ServerConfig(name="bench-zero", max_batch=16)),
+                   PolicyServer(policy, session, ServerConfig(name="bench-rr", max_batch=16), telemetry=tel)]
+    for srv in servers:
+        srv.start()
     print(f"READY {md.num_params} {md.horizon} {len(reply)}", flush=True)
     stop.wait()
-    on.stop()
-    off.stop()
-    zero.stop()
-    logged.stop()
-    print("RERUN " + json.dumps(tel.close()), flush=True)
+    for srv in servers:
+        srv.stop()
+    if tel is not None:
+        print("RERUN " + json.dumps(tel.close()), flush=True)
     raw.undeclare()
     raw_gap.undeclare()
     session.close()

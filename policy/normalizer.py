@@ -38,7 +38,8 @@ class Normalizer:
         return cls(stats)
 
     def _tables(self, key: str, device) -> tuple[torch.Tensor, ...]:
-        """(scale, offset) of x -> x * scale + offset and (inv, base) of y -> y * inv + base, float64."""
+        """float32 (scale, offset) of x -> x * scale + offset and (inv, base) of y -> y * inv + base,
+        computed once per key and device in float64."""
         ck = (key, str(device))
         if ck not in self._t:
             lo = torch.tensor(self.stats[key]["min"], dtype=torch.float64)
@@ -49,26 +50,22 @@ class Normalizer:
             offset = torch.where(ok, -1.0 - lo * scale, -lo)
             inv = torch.where(ok, 1.0 / scale, torch.zeros_like(rng))  # a constant dimension ignores y
             base = torch.where(ok, -offset / scale, lo)
-            self._t[ck] = tuple(t.to(device) for t in (scale, offset, inv, base))
+            self._t[ck] = tuple(t.to(device=device, dtype=torch.float32) for t in (scale, offset, inv, base))
         return self._t[ck]
-
-    def _scale(self, key: str, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
-        s, o = self._tables(key, device)[:2]
-        return s.to(dtype), o.to(dtype)
 
     def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
         if key == "image":
             return x.float() / 255.0
         if key not in self.stats:
             return x.float()
-        s, o = self._scale(key, x.device, torch.float32)
+        s, o = self._tables(key, x.device)[:2]
         return x.float() * s + o
 
     def unnormalize(self, key: str, y: torch.Tensor) -> torch.Tensor:
         if key not in self.stats:
             return y
         inv, base = self._tables(key, y.device)[2:]
-        return y * inv.to(torch.float32) + base.to(torch.float32)
+        return y * inv + base
 
     def normalize_obs(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return {k: self.normalize(k, v) for k, v in obs.items()}
