@@ -8,6 +8,7 @@ the first step that reports success (quicker, but a transient success then count
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -41,6 +42,7 @@ class EpisodeResult:
     wall_s: float
     video: str | None = None
     ever_success: bool = False  # the criterion held at some step (a transient success counts here)
+    actions_sha1: str = ""  # digest of the executed actions (float32): equal digests, equal episodes
 
 
 @dataclass
@@ -117,8 +119,10 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         frames = [penv.render()] if video_dir else []
         success, reward, steps = bool(info.get("success", False)), 0.0, 0
         ever = success
+        digest = hashlib.sha1()
         while steps < cap:
             obs, r, terminated, truncated, info = penv.step()
+            digest.update(np.asarray(info["policy"]["action"], np.float32).tobytes())
             steps += 1
             reward += float(r)
             success = bool(info.get("success", False))  # judged at the last step
@@ -132,7 +136,7 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
             video = _save_gif(frames, Path(video_dir) / f"{env_id or 'env'}_ep{i:03d}_seed{seed + i}.gif")
         results.append(EpisodeResult(index=i, seed=seed + i, success=success, steps=steps, reward=reward,
                                      holds=ex.stats.holds - holds0, wall_s=time.perf_counter() - t0, video=video,
-                                     ever_success=ever))
+                                     ever_success=ever, actions_sha1=digest.hexdigest()))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(success=f"{np.mean([r.success for r in results]):.0%}")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import zenoh
 
 from koopmanflow.protocol.transport import TransportSettings
@@ -13,6 +15,10 @@ def zenoh_config(settings: TransportSettings) -> zenoh.Config:
     cfg = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
     for path, value in settings.json5_items():
         cfg.insert_json5(path, value)
+    if settings.listen is None and settings.fallback_listen is not None:
+        # the file left Zenoh's default (every interface, random port): listen where asked instead
+        if cfg.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
+            cfg.insert_json5("listen/endpoints", json.dumps(settings.fallback_listen))
     return cfg
 
 

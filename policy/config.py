@@ -145,6 +145,10 @@ class TrainConfig:
     ckpt_every: int = 200
     seed: int = 0
     num_threads: int = 2
+    shortcuts: bool = True
+    """exact rearrangements of the training step (the same values and gradients up to float rounding):
+    selected-point backward in the point-cloud encoder, value-last cross-attention, the teacher's two
+    evaluations in one batched call, fused AdamW. false: the plain computation (for checking)."""
 
     def validate(self) -> "TrainConfig":
         if not 0.0 <= self.r_ct < 1.0:

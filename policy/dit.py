@@ -88,9 +88,12 @@ class Attention(nn.Module):
         self.q_norm = QKNorm(self.hd)
         self.k_norm = QKNorm(self.hd)
         self.out = nn.Linear(D, D)
+        self.value_last = True  # training: the rearranged cross-attention (see _cross_value_last)
 
     def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
         B, T, D = x.shape
+        if self.cross and self.training and self.value_last and ctx.shape[1] > T:
+            return self._cross_value_last(x, ctx)
         src = ctx if self.cross else x
         q = self.q(x).view(B, T, self.h, self.hd).transpose(1, 2)
         k, v = self.kv(src).view(B, src.shape[1], 2, self.h, self.hd).permute(2, 0, 3, 1, 4)
@@ -99,6 +102,32 @@ class Attention(nn.Module):
             q, k = rope(q), rope(k)
         y = F.scaled_dot_product_attention(q, k, v)
         return self.out(y.transpose(1, 2).reshape(B, T, D))
+
+    def _cross_value_last(self, x: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+        """The same cross-attention, rearranged for a large batch of T action tokens attending to
+        L >> T observation tokens (training, where the L x D x 2D key / value projection and the key
+        norm on it were the largest cost of a step):
+        - values after the weights: A_h (C W_vh^T + b_vh) = (A_h C) W_vh^T + b_vh (rows of A_h sum
+          to 1), so H * T rows are projected instead of L;
+        - the key norm as a scale on the logits: q.(k r_k g) = r_k (q g).k with r_k = 1/rms(k), so
+          no normalised copy of the L keys is made."""
+        B, T, D = x.shape
+        L, H, hd = ctx.shape[1], self.h, self.hd
+        q = self.q_norm(self.q(x).view(B, T, H, hd).transpose(1, 2)) * (self.k_norm.weight * hd ** -0.5)
+        k = F.linear(ctx, self.kv.weight[:D], self.kv.bias[:D])  # (B, L, D): heads side by side
+        r = torch.rsqrt(torch.linalg.vector_norm(k.view(B, L, H, hd), dim=-1).square() / hd + self.k_norm.eps)
+        # every head's logits from one matmul against the keys as they lie: q block-diagonal over heads
+        qb = (q.unsqueeze(3) * self._head_eye(H, q)).reshape(B, H * T, D)  # (B, H*T, H*hd)
+        logits = torch.bmm(qb, k.transpose(1, 2)).view(B, H, T, L) * r.transpose(1, 2).unsqueeze(2)
+        a = logits.softmax(dim=-1)
+        ac = torch.bmm(a.view(B, H * T, L), ctx).view(B, H, T, D)  # attention-weighted observation tokens
+        wv = self.kv.weight[D:].view(H, hd, D)
+        y = torch.einsum("bhtd,hed->bthe", ac, wv) + self.kv.bias[D:].view(H, hd)
+        return self.out(y.reshape(B, T, D))
+
+    @staticmethod
+    def _head_eye(H: int, like: torch.Tensor) -> torch.Tensor:
+        return torch.eye(H, dtype=like.dtype, device=like.device).view(1, H, 1, H, 1)
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:

@@ -19,7 +19,15 @@ from .config import ModelConfig
 
 
 class PointCloudEncoder(nn.Module):
-    """DP3-style: per-point (Linear -> LayerNorm -> ReLU) stack, max-pool over points."""
+    """DP3-style: per-point (Linear -> LayerNorm -> ReLU) stack, max-pool over points.
+
+    Training takes a shortcut that changes no value and no gradient: the max-pool passes gradient
+    only to the point that wins each channel, and the token projection only to the kept token points,
+    so the per-point MLP runs once over all N points without autograd (to find the winners) and again,
+    with autograd, over the <= C + K points that receive gradient (C = output channels, K = tokens;
+    96 of 512 at ``small``). The MLP acts on each point alone, so the recomputed features of those
+    points are the features of the full pass. ``selected_backward = False`` turns the shortcut off.
+    """
 
     def __init__(self, hidden: tuple[int, ...], out_dim: int, num_tokens: int):
         super().__init__()
@@ -31,15 +39,29 @@ class PointCloudEncoder(nn.Module):
         self.global_proj = nn.Sequential(nn.Linear(i, out_dim), nn.LayerNorm(out_dim))
         self.token_proj = nn.Linear(i, out_dim)
         self.num_tokens = num_tokens
+        self.selected_backward = True
+
+    def _token_index(self, N: int, device) -> torch.Tensor:
+        K = min(self.num_tokens, N)
+        return torch.linspace(0, N - 1, K, device=device).round().long()
 
     def forward(self, pc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # pc: (B, S, N, 3) -> global (B, S, out), tokens (B, S * K, out)
-        f = self.mlp(pc)
-        g = self.global_proj(f.amax(dim=2))
-        N = pc.shape[2]
-        K = min(self.num_tokens, N)
-        idx = torch.linspace(0, N - 1, K, device=pc.device).round().long()
-        tok = self.token_proj(f[:, :, idx])  # (B, S, K, out)
+        idx = self._token_index(pc.shape[2], pc.device)
+        C = self.token_proj.in_features
+        if not (torch.is_grad_enabled() and self.selected_backward) or pc.shape[2] <= C + len(idx):
+            f = self.mlp(pc)
+            pooled, tok_f = f.amax(dim=2), f[:, :, idx]
+        else:
+            with torch.no_grad():
+                win = self.mlp(pc).argmax(dim=2)  # (B, S, C): the point that wins each channel
+            sel = torch.cat([win, idx.expand(*win.shape[:2], -1)], dim=2)  # (B, S, C + K)
+            pts = torch.gather(pc, 2, sel.unsqueeze(-1).expand(-1, -1, -1, 3))
+            f = self.mlp(pts)  # (B, S, C + K, C), with autograd
+            pooled = f[:, :, :C].diagonal(dim1=2, dim2=3)  # channel c of the point that wins c
+            tok_f = f[:, :, C:]
+        g = self.global_proj(pooled)
+        tok = self.token_proj(tok_f)  # (B, S, K, out)
         return g, tok.flatten(1, 2)
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch.profiler import record_function
 
 from .config import TrainConfig
 from .model import KoopmanFlowNet
@@ -75,9 +76,18 @@ def _take(obs: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]:
     return {k: v[sl] for k, v in obs.items()}
 
 
+def _halves(out, n: int):
+    """Split a VelocityOut of a doubled batch into its first and second n samples."""
+    def part(sl):
+        return type(out)(*(None if f is None or f.dim() == 0 else f[sl] for f in
+                           (out.v, out.v_inv, out.v_var, out.recon)))
+    return part(slice(0, n)), part(slice(n, 2 * n))
+
+
 def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, torch.Tensor], x1: torch.Tensor,
                cfg: TrainConfig, gen: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-    """One step's total loss and its parts. obs and x1 normalised; x1 (B, T, A)."""
+    """One step's total loss and its parts. obs and x1 normalised; x1 (B, T, A).
+    With ``cfg.shortcuts`` the teacher's two evaluations (at X_t' and at X_t) run as one batched call."""
     B, dev = x1.shape[0], x1.device
     n_ct = split_batch(B, cfg.r_ct)
     x0 = torch.randn(x1.shape, generator=gen, device=dev)
@@ -91,20 +101,27 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
     x_t = interpolate(x0, x1, t)
 
     want_recon = model.cfg.koopman_recon and model.has_hkffn
-    c, tok = model.encode_obs(obs)
-    out = model.velocity(x_t, t, dt, c, tok, want_recon=want_recon)
+    with record_function("kf/encoders"):
+        c, tok = model.encode_obs(obs)
+    with record_function("kf/student_velocity"):
+        out = model.velocity(x_t, t, dt, c, tok, want_recon=want_recon)
     parts: dict[str, torch.Tensor] = {}
     parts["fm"] = F.mse_loss(out.v[n_ct:], (x1 - x0)[n_ct:])
 
     if n_ct > 0:
         xt_c, x1_c, x0_c = x_t[:n_ct], x1[:n_ct], x0[:n_ct]
         x_t2 = interpolate(x0_c, x1_c, t2_ct)
-        with torch.no_grad():
+        with torch.no_grad(), record_function("kf/teacher"):
             tc, ttok = teacher.encode_obs(_take(obs, slice(0, n_ct)))
             dt_te = dt_ct if cfg.teacher_dt == "same" else torch.zeros_like(dt_ct)
-            te2 = teacher.velocity(x_t2, t2_ct, dt_te, tc, ttok)
+            if model.has_hkffn and cfg.use_decoupled and cfg.shortcuts:  # teacher at (X_t', t') and at (X_t, t): one batched call
+                both = teacher.velocity(torch.cat([x_t2, xt_c]), torch.cat([t2_ct, t_ct]), torch.cat([dt_te, dt_te]),
+                                        torch.cat([tc, tc]), torch.cat([ttok, ttok]))
+                te2, te1 = _halves(both, n_ct)
+            else:
+                te2 = teacher.velocity(x_t2, t2_ct, dt_te, tc, ttok)
+                te1 = teacher.velocity(xt_c, t_ct, dt_te, tc, ttok) if (model.has_hkffn and cfg.use_decoupled) else None
             target = ct_target(xt_c, t_ct, x_t2, t2_ct, te2.v)
-            te1 = teacher.velocity(xt_c, t_ct, dt_te, tc, ttok) if (model.has_hkffn and cfg.use_decoupled) else None
         if cfg.use_ct:
             parts["ct"] = F.mse_loss(out.v[:n_ct], target)
         if model.has_hkffn:

@@ -95,5 +95,17 @@ class KoopmanFlowNet(nn.Module):
             return None
         return [bool(b) for b in self.readout.filter.mask.tolist()]
 
+    def set_training_shortcuts(self, on: bool) -> "KoopmanFlowNet":
+        """Turn the exact training rearrangements on (default) or off: the point-cloud encoder's
+        selected-point backward and the value-last cross-attention. Either way the values and gradients
+        are the same up to float rounding (tests/policy/test_train_speed.py); off is the plain
+        computation, kept for checking and for bench/train_speed.py's baseline."""
+        for mod in self.modules():
+            if hasattr(mod, "selected_backward"):
+                mod.selected_backward = on
+            if hasattr(mod, "value_last"):
+                mod.value_last = on
+        return self
+
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -93,6 +93,38 @@ def evaluate(model: KoopmanFlowNet, sampler: SequenceSampler, norm: Normalizer, 
     return float(((out["actions"] - x1) ** 2).mean())
 
 
+def make_optimizer(model: nn.Module, tc) -> torch.optim.Optimizer:
+    """AdamW; with ``tc.shortcuts`` its fused kernel (one pass over all parameters, CPU and CUDA;
+    ~6x faster than the per-tensor loop at ``small`` on 2 CPU cores)."""
+    return torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay,
+                             **({"fused": True} if tc.shortcuts else {}))
+
+
+def train_step(loss_mod: nn.Module, model: KoopmanFlowNet, ema: EMA, opt: torch.optim.Optimizer, sampler: SequenceSampler,
+               norm: Normalizer, tc, step: int, rank: int = 0, device="cpu") -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+    """One optimiser step of kf-train (without the learning-rate schedule): draw the batch of step
+    ``step`` (seeded by (seed, step, rank)), the fused loss, backward, clip, AdamW, EMA. The parts are
+    labelled for torch.profiler (``kf/...``; bench/train_speed.py reads the shares from them)."""
+    from torch.profiler import record_function
+
+    with record_function("kf/data"):
+        rng = np.random.default_rng([tc.seed, step, rank])
+        gen = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**62)))
+        obs, x1 = _to_torch(sampler.sample(tc.batch_size, rng), norm, device)
+        if device != "cpu":
+            gen = torch.Generator(device=device).manual_seed(int(rng.integers(2**62)))
+    total, parts = loss_mod(ema.model, obs, x1, tc, gen)
+    with record_function("kf/backward"):
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+    with record_function("kf/optimizer"):
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        opt.step()
+    with record_function("kf/ema_update"):
+        ema.update(model)
+    return total, parts, gn
+
+
 def _lr_lambda(warmup: int, total: int):
     def f(step: int) -> float:
         if step < warmup:
@@ -114,7 +146,7 @@ def _data_str(data) -> str:
 
 def train(data: str | Path | list, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
           seed: int | None = None, device: str = "cpu", overrides: list[str] | None = None, name: str | None = None,
-          obs_keys: list[str] | None = None, progress: bool = True) -> dict[str, Any]:
+          obs_keys: list[str] | None = None, progress: bool = True, keep_every: int = 0) -> dict[str, Any]:
     """Train (or resume) a run; returns the summary written to ``losses.json``."""
     p = apply_overrides(get_preset(config), overrides or [])
     tc, mc = p.train, p.model
@@ -149,7 +181,8 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
 
     model = KoopmanFlowNet(mc, obs_spec, buf.action_dim).to(device).train()
     ema = EMA(model, tc.ema_max_decay, tc.ema_power)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    model.set_training_shortcuts(tc.shortcuts)
+    opt = make_optimizer(model, tc)
     run_cfg = {"config": config, "model": to_dict(mc), "train": to_dict(tc), "default_nfe": p.default_nfe,
                "data": _data_str(data), "obs_spec": obs_spec, "world_size": world}
     history: dict[str, Any] = {"run": run_cfg, "train": [], "val": []}
@@ -187,6 +220,8 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         training = {"steps": step, "config": config, "data": _data_str(data), "seed": tc.seed, "world_size": world,
                     "train_episodes": int(len(train_eps)), "val_episodes": int(len(val_eps)), **val}
         save_checkpoint(out / "ckpt", ema.model, norm, obs_spec, name, p.default_nfe, training)
+        if keep_every and step % keep_every == 0:  # a snapshot kept for success-against-samples curves
+            save_checkpoint(out / f"ckpt-{step:06d}", ema.model, norm, obs_spec, name, p.default_nfe, training)
         save_train_state(out, model, ema.model, opt, {"step": step, "ema_step": ema.step, "run": run_cfg,
                                                       "normalizer": norm.to_dict()})
         _write_json(out / "losses.json", history)
@@ -210,18 +245,8 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
                         print(f"kf-train: warning: the frequency mask keeps every bin ({m.mask.numel()} of "
                               f"{m.mask.numel()}) at alpha={m.alpha}: X_var = 0, so the variant branch is idle "
                               "(v_var is constant); lower model.alpha or use a longer horizon", file=sys.stderr)
-        rng = np.random.default_rng([tc.seed, step, rank])
-        gen = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**62)))
-        obs, x1 = _to_torch(tr.sample(tc.batch_size, rng), norm, device)
-        if device != "cpu":
-            gen = torch.Generator(device=device).manual_seed(int(rng.integers(2**62)))
-        total, parts = loss_mod(ema.model, obs, x1, tc, gen)
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-        opt.step()
+        total, parts, gn = train_step(loss_mod, model, ema, opt, tr, norm, tc, step, rank, device)
         sched.step()
-        ema.update(model)
         for k, v in {"loss": float(total.detach()), **parts}.items():
             acc[k] = acc.get(k, 0.0) + v
         n_acc += 1
@@ -257,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--obs-keys", nargs="+", help="observation keys to use (default: all in the dataset)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config field, e.g. model.alpha=0.9 train.r_ct=0.25 (repeatable)")
+    ap.add_argument("--keep-every", type=int, default=0, metavar="N",
+                    help="also keep the EMA checkpoint of every N-th step as ckpt-<step>/ (N a multiple of "
+                         "train.ckpt_every; default 0: only the latest, ckpt/)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -265,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         h = train(a.data, a.config, a.out, a.steps, a.batch_size, a.seed, a.device, a.set, a.name, a.obs_keys,
-                  progress=not a.no_progress)
+                  progress=not a.no_progress, keep_every=a.keep_every)
     except (ConfigError, CheckpointError, ValueError) as e:
         print(f"kf-train: error: {e}", file=sys.stderr)
         return 2

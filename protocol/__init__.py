@@ -5,8 +5,8 @@ Array codec, versioned messages, error codes, key expressions, transport setting
 """
 
 from .codec import ALLOWED_DTYPES, DEFAULT_LIMITS, DTYPE_CODES, EXT_NDARRAY, Limits, packb, unpackb
-from .errors import (BAD_REQUEST, BAD_SHAPE, ERROR_CODES, INTERNAL, NON_FINITE, OVERLOADED, TOO_LARGE, VERSION,
-                     ProtocolError)
+from .errors import (BAD_REQUEST, BAD_SHAPE, ERROR_CODES, INTERNAL, NON_FINITE, NON_FINITE_OUTPUT, OVERLOADED,
+                     TOO_LARGE, VERSION, ProtocolError)
 from .keys import PolicyKeys, new_replica_id, parse_policy_key
 from .messages import (MAX_NFE, PROTOCOL_VERSION, ActReply, ActRequest, ErrorReply, Meta, decode_meta,
                        decode_reply, decode_request, decode_stats, encode, encode_stats)
@@ -15,8 +15,8 @@ from .transport import TransportSettings
 
 __all__ = [
     "ALLOWED_DTYPES", "DEFAULT_LIMITS", "DTYPE_CODES", "EXT_NDARRAY", "Limits", "packb", "unpackb",
-    "BAD_REQUEST", "BAD_SHAPE", "ERROR_CODES", "INTERNAL", "NON_FINITE", "OVERLOADED", "TOO_LARGE", "VERSION",
-    "ProtocolError", "PolicyKeys", "new_replica_id", "parse_policy_key", "MAX_NFE", "PROTOCOL_VERSION",
+    "BAD_REQUEST", "BAD_SHAPE", "ERROR_CODES", "INTERNAL", "NON_FINITE", "NON_FINITE_OUTPUT", "OVERLOADED",
+    "TOO_LARGE", "VERSION", "ProtocolError", "PolicyKeys", "new_replica_id", "parse_policy_key", "MAX_NFE", "PROTOCOL_VERSION",
     "ActReply", "ActRequest", "ErrorReply", "Meta", "decode_meta", "decode_reply", "decode_request",
     "decode_stats", "encode", "encode_stats", "ArraySpec", "Policy", "PolicyMetadata", "TransportSettings",
 ]

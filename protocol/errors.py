@@ -14,8 +14,9 @@ TOO_LARGE = "too_large"  # message or array over the size limits
 VERSION = "version"  # the peers speak different protocol versions
 OVERLOADED = "overloaded"  # the server's queue is full; retry later or on another replica
 INTERNAL = "internal"  # the server failed on a valid request (a bug); the message has the cause
+NON_FINITE_OUTPUT = "non_finite_output"  # the policy's chunk for this observation holds NaN or inf: never sent as ok
 
-ERROR_CODES = (BAD_REQUEST, BAD_SHAPE, NON_FINITE, TOO_LARGE, VERSION, OVERLOADED, INTERNAL)
+ERROR_CODES = (BAD_REQUEST, BAD_SHAPE, NON_FINITE, TOO_LARGE, VERSION, OVERLOADED, INTERNAL, NON_FINITE_OUTPUT)
 
 
 class ProtocolError(Exception):

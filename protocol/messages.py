@@ -30,6 +30,9 @@ def _header(msg: Any, expected: str | tuple[str, ...]) -> str:
     v = msg.get("v")
     if v is None:
         raise ProtocolError(BAD_REQUEST, "message has no protocol version field 'v'")
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ProtocolError(BAD_REQUEST, f"field 'v' must be an integer (the protocol version, {PROTOCOL_VERSION}), "
+                                         f"got {type(v).__name__}", _safe_id(msg.get("id")))
     if v != PROTOCOL_VERSION:
         raise ProtocolError(
             VERSION,
@@ -39,8 +42,9 @@ def _header(msg: Any, expected: str | tuple[str, ...]) -> str:
         )
     t = msg.get("type")
     allowed = (expected,) if isinstance(expected, str) else expected
-    if t not in allowed:
-        raise ProtocolError(BAD_REQUEST, f"message type {t!r}, expected {' or '.join(allowed)}", _safe_id(msg.get("id")))
+    if not isinstance(t, str) or t not in allowed:
+        shown = repr(t) if isinstance(t, (str, int, float, type(None))) else f"a {type(t).__name__}"
+        raise ProtocolError(BAD_REQUEST, f"message type {shown}, expected {' or '.join(allowed)}", _safe_id(msg.get("id")))
     return t
 
 
@@ -113,8 +117,11 @@ class ActRequest:
         if episode is not None and _safe_id(episode) is None:
             raise ProtocolError(BAD_REQUEST, f"field 'episode' must be an int64, a short string or nil, got {episode!r}", rid)
         step = _opt_int(msg, "step", 0, _INT64_MAX, rid)
+        if step is None:
+            raise ProtocolError(BAD_REQUEST, "field 'step' (the observation's step in its episode, an integer >= 0) "
+                                             "is required", rid)
         return cls(
-            id=rid, obs=obs, episode=episode, step=0 if step is None else step,
+            id=rid, obs=obs, episode=episode, step=step,
             nfe=_opt_int(msg, "nfe", 1, MAX_NFE, rid), seed=_opt_int(msg, "seed", 0, _INT64_MAX, rid),
             recording=_opt_str(msg, "recording", rid), rec_step=_opt_int(msg, "rec_step", 0, _INT64_MAX, rid),
         )

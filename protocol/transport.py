@@ -22,6 +22,8 @@ class TransportSettings:
     multicast: multicast scouting (off by default: explicit endpoints, predictable in tests and fleets).
     low_latency: Zenoh's LowLatency unicast transport (QoS off); both sides should set it alike.
     config_file: a Zenoh JSON5 config loaded first; the fields above override it only where set.
+    fallback_listen: where to listen when neither ``listen`` nor the config file names any endpoint
+        (kf-serve and kf-router: loopback, so nothing listens beyond this machine unless asked).
     """
 
     mode: str = "peer"
@@ -31,6 +33,7 @@ class TransportSettings:
     low_latency: bool = False
     config_file: str | None = None
     reconnect_ms: int = 500
+    fallback_listen: list[str] | None = None
 
     def __post_init__(self):
         if self.mode not in MODES:

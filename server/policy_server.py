@@ -22,8 +22,9 @@ import numpy as np
 import zenoh
 
 import koopmanflow
-from koopmanflow.protocol import (DEFAULT_LIMITS, INTERNAL, OVERLOADED, ActReply, ErrorReply, Limits, Meta, Policy,
-                                  PolicyKeys, ProtocolError, decode_request, encode, encode_stats, new_replica_id)
+from koopmanflow.protocol import (BAD_REQUEST, DEFAULT_LIMITS, INTERNAL, NON_FINITE_OUTPUT, OVERLOADED, ActReply,
+                                  ErrorReply, Limits, Meta, Policy, PolicyKeys, ProtocolError, decode_request, encode,
+                                  encode_stats, new_replica_id)
 
 from .stats import ServerStats
 from koopmanflow.protocol.validate import validate_obs
@@ -217,6 +218,11 @@ class PolicyServer:
             except ProtocolError as e:
                 self._refuse(q, e.code, e.message, e.request_id)
                 continue
+            except Exception as e:  # anything else a malformed request trips: its own error, never the batch's
+                log.debug("request failed to decode:\n%s", traceback.format_exc())
+                self._refuse(q, BAD_REQUEST, f"the request could not be read ({type(e).__name__}: {e}); "
+                                             "see docs/protocol.md for the act request's fields")
+                continue
             groups[req.nfe or meta.default_nfe].append((q, t_arr, req, obs))
         for nfe, items in groups.items():
             self._infer_group(nfe, items, t_start)
@@ -245,8 +251,14 @@ class PolicyServer:
             return
         infer_ms = (t1 - t0) * 1e3
         self.stats.batch(n, infer_ms)
+        finite = np.isfinite(actions).all(axis=(1, 2)) & np.isfinite(e_inv).all(axis=1) & np.isfinite(e_var).all(axis=1)
         served = []
         for i, (q, t_arr, req, _) in enumerate(items):
+            if not finite[i]:  # e.g. finite but extreme observations far outside the training data
+                self._refuse(q, NON_FINITE_OUTPUT, "the policy's chunk for this observation holds NaN or inf (is the "
+                                                   "observation far outside what the policy was trained on?); no "
+                                                   "actions are sent", req.id)
+                continue
             queue_ms = (t_start - t_arr) * 1e3
             total_ms = (time.perf_counter() - t_arr) * 1e3
             rep = ActReply(id=req.id, actions=actions[i], energy_inv=e_inv[i], energy_var=e_var[i],
@@ -259,9 +271,9 @@ class PolicyServer:
                 log.debug("reply to %s failed: %s", req.id, e)
             finally:
                 q.drop()
-            served.append((req, queue_ms, total_ms))
+            served.append((i, req, queue_ms, total_ms))
         if self.telemetry is not None:  # after every reply of the batch went out: queue puts only
-            for i, (req, queue_ms, total_ms) in enumerate(served):
+            for i, req, queue_ms, total_ms in served:
                 self.telemetry.chunk(req.recording, self.replica, req.step if req.rec_step is None else req.rec_step,
                                      e_inv[i], e_var[i], nfe, n, queue_ms, infer_ms, total_ms)
 

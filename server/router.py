@@ -17,15 +17,18 @@ from koopmanflow.protocol import TransportSettings
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
-def run_router(listen: list[str], stop: threading.Event, config_file: str | None = None,
+def run_router(listen: list[str] | None, stop: threading.Event, config_file: str | None = None,
                low_latency: bool = False, on_ready=None) -> None:
-    """Run a router until ``stop`` is set."""
+    """Run a router until ``stop`` is set. No ``listen``: the config file's endpoints, else DEFAULT_LISTEN."""
     from koopmanflow.client.session import open_session
 
-    settings = TransportSettings(mode="router", listen=listen, config_file=config_file, low_latency=low_latency)
+    from .serve import listening_on
+
+    settings = TransportSettings(mode="router", listen=list(listen) or None, config_file=config_file,
+                                 low_latency=low_latency, fallback_listen=[DEFAULT_LISTEN])
     session = open_session(settings)
     try:
-        print(f"kf-router: routing on {', '.join(listen)} (zid {session.zid()})", flush=True)
+        print(f"kf-router: routing on {listening_on(settings)} (zid {session.zid()})", flush=True)
         if on_ready is not None:
             on_ready(session)
         stop.wait()
@@ -46,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        run_router(a.listen or [DEFAULT_LISTEN], stop, a.zenoh_config, a.low_latency)
+        run_router(a.listen or [], stop, a.zenoh_config, a.low_latency)
     except RuntimeError as e:
         print(f"kf-router: error: {e}", file=sys.stderr)
         return 2

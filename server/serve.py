@@ -42,12 +42,25 @@ class ServeArgs:
     rerun_web_port: int = 9090
 
     def transport(self) -> TransportSettings:
+        """--listen if given; else, in peer mode, what the --zenoh-config file names, else DEFAULT_LISTEN
+        (loopback); in client mode nothing (the router is the only link)."""
         listen = list(self.listen)
-        if not listen and self.mode == "peer" and not self.zenoh_config:
-            listen = [DEFAULT_LISTEN]
         return TransportSettings(mode=self.mode, listen=listen if (listen or self.mode == "client") else None,
                                  connect=list(self.connect), config_file=self.zenoh_config,
-                                 low_latency=self.low_latency)
+                                 low_latency=self.low_latency,
+                                 fallback_listen=[DEFAULT_LISTEN] if self.mode == "peer" else None)
+
+
+def listening_on(settings: TransportSettings) -> str:
+    """The listen endpoints the session is opened with (flags, else config file, else the fallback)."""
+    import json
+
+    from koopmanflow.client.session import zenoh_config
+
+    eps = json.loads(zenoh_config(settings).get_json("listen/endpoints"))
+    if isinstance(eps, dict):  # Zenoh's per-mode form
+        eps = eps.get(settings.mode, [])
+    return ", ".join(eps) or "nowhere"
 
 
 def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
@@ -80,7 +93,7 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
                               telemetry=telemetry)
         with server:
             md = policy.metadata
-            where = ", ".join(settings.listen or []) or "zenoh default"
+            where = listening_on(settings)
             via = f" via {', '.join(settings.connect)}" if settings.connect else ""
             print(f"kf-serve: serving {md.name!r} ({md.num_params / 1e6:.2f}M params, T={md.horizon}, "
                   f"A={md.action_dim}, nfe {md.default_nfe}, {args.device}) on {server.act_key} | "

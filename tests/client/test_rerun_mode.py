@@ -95,7 +95,7 @@ def test_act_request_carries_the_recording_timeline_step():
     back = decode_request(encode(ActRequest(id=1, obs=obs, step=3, recording="rec", rec_step=103)))
     assert (back.step, back.recording, back.rec_step) == (3, "rec", 103)
     assert decode_request(encode(ActRequest(id=1, obs=obs))).rec_step is None  # optional
-    bad = packb({"v": 1, "type": "act", "id": 1, "obs": obs, "rec_step": -1})
+    bad = packb({"v": 1, "type": "act", "id": 1, "step": 0, "obs": obs, "rec_step": -1})
     with pytest.raises(ProtocolError, match="rec_step") as e:
         decode_request(bad)
     assert e.value.code == "bad_request"

@@ -26,7 +26,7 @@ def good(i=0):
 def req_with(**obs_changes):
     o = dummy_obs(0.0)
     o.update(obs_changes)
-    return packb({"v": PROTOCOL_VERSION, "type": "act", "id": 9, "obs": o})
+    return packb({"v": PROTOCOL_VERSION, "type": "act", "id": 9, "step": 0, "obs": o})
 
 
 nan_pc = np.zeros((1, 16, 3), np.float32)
@@ -42,7 +42,7 @@ BAD = {
     "wrong dtype": (req_with(agent_pos=np.zeros((1, 5), np.float64)), "bad_shape"),
     "int dtype": (req_with(point_cloud=np.zeros((1, 16, 3), np.int32)), "bad_shape"),
     "wrong shape": (req_with(point_cloud=np.zeros((1, 15, 3), np.float32)), "bad_shape"),
-    "missing key": (packb({"v": PROTOCOL_VERSION, "type": "act", "id": 9,
+    "missing key": (packb({"v": PROTOCOL_VERSION, "type": "act", "id": 9, "step": 0,
                            "obs": {"agent_pos": np.zeros((1, 5), np.float32)}}), "bad_shape"),
     "nan": (req_with(point_cloud=nan_pc), "non_finite"),
     "inf": (req_with(agent_pos=inf_pos), "non_finite"),

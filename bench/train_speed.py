@@ -1,0 +1,168 @@
+"""Training throughput of kf-train (samples/s) with and without its exact shortcuts, and where a step goes.
+
+    python bench/train_speed.py [--config small] [--steps 20] [--rounds 3] [--threads 2]
+                                [--quality-data data/laptop.zarr --quality-steps 300] [--out results/bench_train.json]
+
+For each batch shape (dexart-bucket: 30-d state, 2 x 512 points, 30-d action; MetaWorld: 9-d state,
+2 x 512 points, 4-d action; batch 128, `small`), one optimiser step is kf-train's own ``train_step``
+(policy/train.py) on a synthetic replay buffer of that shape. Two variants, measured in one run,
+round-robin (``--rounds`` rounds of ``--steps`` timed steps each, medians), so machine noise hits both:
+- ``plain``: ``train.shortcuts=false``, the computation written out as the paper states it;
+- ``shortcuts``: the default (the selected-point backward of the point-cloud encoder, the value-last
+  cross-attention, the teacher's two evaluations in one call, fused AdamW). Both give the same values
+  and gradients up to float rounding (tests/policy/test_train_speed.py).
+Each part's share of a step (data loading, encoders, student velocity, EMA teacher, backward,
+optimiser, EMA update) comes from torch.profiler ranges (``kf/...``) over a separate profiled round.
+
+Quality (``--quality-data``): two kf-train runs on the same data and seed, shortcuts on and off, for
+``--quality-steps`` steps at batch 128; their held-out NFE-1 MSE (kf-train's own validation, the same
+fixed draws) at equal samples seen is written beside the speeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from koopmanflow.policy.config import get_preset
+from koopmanflow.policy.dataset import ReplayBuffer, SequenceSampler
+from koopmanflow.policy.ema import EMA
+from koopmanflow.policy.model import KoopmanFlowNet
+from koopmanflow.policy.normalizer import Normalizer
+from koopmanflow.policy.train import LossModule, make_optimizer, train, train_step
+
+SHAPES = {"dexart-bucket": (30, 30), "metaworld": (9, 4)}  # (state dim, action dim); 512 points each
+PARTS = ("kf/data", "kf/encoders", "kf/student_velocity", "kf/teacher", "kf/backward", "kf/optimizer", "kf/ema_update")
+
+
+def synthetic_buffer(state_dim: int, action_dim: int, episodes: int = 100, length: int = 200, seed: int = 0) -> ReplayBuffer:
+    rng = np.random.default_rng(seed)
+    n = episodes * length
+    t = np.linspace(0, 1, length, dtype=np.float32)
+    data = {
+        "agent_pos": (rng.normal(size=(episodes, 1, state_dim)) + np.sin(6 * t)[None, :, None]).reshape(n, state_dim),
+        "point_cloud": rng.uniform(-0.3, 0.3, (n, 512, 3)),
+        "action": np.tanh(rng.normal(size=(episodes, 1, action_dim)) + np.cos(4 * t)[None, :, None]).reshape(n, action_dim),
+    }
+    return ReplayBuffer({k: v.astype(np.float32) for k, v in data.items()}, np.arange(1, episodes + 1) * length)
+
+
+class Variant:
+    def __init__(self, config: str, buf: ReplayBuffer, shortcuts: bool, seed: int = 0):
+        p = get_preset(config)
+        self.tc, mc = p.train, p.model
+        self.tc.shortcuts = shortcuts
+        torch.manual_seed(seed)
+        self.sampler = SequenceSampler(buf, np.arange(buf.n_episodes), mc.n_obs_steps, mc.horizon)
+        self.norm = Normalizer.fit({k: v[::10] for k, v in buf.data.items()})
+        self.model = KoopmanFlowNet(mc, buf.obs_spec(), buf.action_dim).train().set_training_shortcuts(shortcuts)
+        self.ema = EMA(self.model, self.tc.ema_max_decay, self.tc.ema_power)
+        self.opt = make_optimizer(self.model, self.tc)
+        self.loss_mod = LossModule(self.model)
+        self.step = 0
+
+    def run(self, n: int) -> float:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            train_step(self.loss_mod, self.model, self.ema, self.opt, self.sampler, self.norm, self.tc, self.step)
+            self.step += 1
+        return (time.perf_counter() - t0) / n
+
+    def shares(self, n: int) -> dict[str, float]:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            total = self.run(n) * n
+        ms = {e.key: e.cpu_time_total / 1e3 / n for e in prof.key_averages() if e.key in PARTS}
+        out = {k.removeprefix("kf/"): round(ms.get(k, 0.0), 2) for k in PARTS}
+        out["step_ms_profiled"] = round(total / n * 1e3, 2)
+        out["other_ms"] = round(out["step_ms_profiled"] - sum(out[k.removeprefix("kf/")] for k in PARTS), 2)
+        return out
+
+
+def bench_shape(name: str, config: str, steps: int, rounds: int) -> dict:
+    S, A = SHAPES[name]
+    buf = synthetic_buffer(S, A)
+    variants = {"plain": Variant(config, buf, False), "shortcuts": Variant(config, buf, True)}
+    batch = variants["plain"].tc.batch_size
+    for v in variants.values():
+        v.run(3)  # warm-up
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(rounds):
+        for k, v in variants.items():
+            times[k].append(v.run(steps))
+    res = {"batch_size": batch, "params": variants["plain"].model.num_params()}
+    for k, v in variants.items():
+        med = statistics.median(times[k])
+        res[k] = {"step_s_median": round(med, 4), "step_s_rounds": [round(x, 4) for x in times[k]],
+                  "samples_per_s": round(batch / med, 1), "parts_ms": v.shares(max(3, steps // 4))}
+    res["speedup"] = round(res["shortcuts"]["samples_per_s"] / res["plain"]["samples_per_s"], 3)
+    return res
+
+
+def quality(data: str, config: str, steps: int, overrides: list[str]) -> dict:
+    out = {"data": data, "config": config, "steps": steps, "overrides": overrides}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, on in (("plain", False), ("shortcuts", True)):
+            t0 = time.perf_counter()
+            h = train(data, config, Path(tmp) / k, steps=steps, overrides=[*overrides, f"train.shortcuts={str(on).lower()}",
+                                                                           f"train.ckpt_every={max(1, steps // 3)}"],
+                      progress=False)
+            out[k] = {"val": h["val"], "wall_s": round(time.perf_counter() - t0, 1),
+                      "final_train_loss": h["train"][-1]["loss"]}
+    a, b = out["plain"]["val"][-1]["val_mse_nfe1"], out["shortcuts"]["val"][-1]["val_mse_nfe1"]
+    out["val_mse_nfe1_ratio"] = round(b / a, 4)
+    out["wall_speedup"] = round(out["plain"]["wall_s"] / out["shortcuts"]["wall_s"], 3)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="small")
+    ap.add_argument("--steps", type=int, default=20, help="timed steps per variant per round")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (kf-train's default: 2)")
+    ap.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=list(SHAPES))
+    ap.add_argument("--quality-data", default=None, help="a replay buffer for the quality check (e.g. data/laptop.zarr)")
+    ap.add_argument("--quality-steps", type=int, default=300)
+    ap.add_argument("--quality-set", action="append", default=["model.alpha=0.8"], metavar="KEY=VALUE")
+    ap.add_argument("--out", default="results/bench_train.json")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    res = {"bench": "train_speed", "command": " ".join(["python", *sys.argv]), "config": a.config,
+           "threads": a.threads, "torch": torch.__version__, "machine": platform.machine(),
+           "cpus": os.cpu_count(), "load_avg_before": os.getloadavg()[0], "date": time.strftime("%Y-%m-%d %H:%M"),
+           "shapes": {}}
+    for s in a.shapes:
+        res["shapes"][s] = bench_shape(s, a.config, a.steps, a.rounds)
+        r = res["shapes"][s]
+        print(f"{s}: plain {r['plain']['samples_per_s']} samples/s, shortcuts {r['shortcuts']['samples_per_s']} "
+              f"samples/s: x{r['speedup']}", flush=True)
+    if a.quality_data:
+        res["quality"] = quality(a.quality_data, a.config, a.quality_steps, a.quality_set)
+        q = res["quality"]
+        print(f"quality on {a.quality_data}, {a.quality_steps} steps: val NFE-1 MSE plain "
+              f"{q['plain']['val'][-1]['val_mse_nfe1']:.5f}, shortcuts {q['shortcuts']['val'][-1]['val_mse_nfe1']:.5f} "
+              f"(ratio {q['val_mse_nfe1_ratio']}); wall x{q['wall_speedup']}", flush=True)
+    res["load_avg_after"] = os.getloadavg()[0]
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(res, indent=1) + "\n")
+    tmp.replace(out)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,221 @@
+"""`kf-eval`: closed-loop success of a checkpoint on an env, in process or through kf-serve.
+
+    kf-eval [--ckpt DIR] --env dexart-laptop [--episodes 50] [--nfe K] [--instances seen|unseen]
+            [--seed S] [--json PATH] [--video DIR] [--serve]
+
+The episodes run through the same code as kf-client: the runner (client/runner.py) and the
+receding-horizon executor (client/executor.py: ask for a chunk, execute its first n_action_steps,
+ask again). In process (the default) the executor talks to the checkpoint directly
+(client/inprocess.py, the server's own LocalPolicy); with ``--serve`` kf-serve is started on a free
+127.0.0.1 port and the same episodes go through Zenoh. Each episode's noise X_0 is seeded by its
+env seed, so the same seeds give the same episodes both ways (tests/client/test_eval.py).
+
+Success is the env's own criterion at the episode's last step; "at some step" (the criterion held at
+any step) is reported beside it. Episode seeds are ``seed, seed + 1, ...``; the default first seed,
+100000, is far from kf-collect's (0 and 1000 onwards, one per attempt), so no evaluation episode
+repeats a demonstration's start. Without ``--ckpt`` the bundled checkpoint is evaluated.
+
+The JSON holds the command line, the checkpoint (its path, name and training summary), the env,
+instances, NFE, the success rates and one record per episode (seed, success, success at some step,
+length, return, a digest of the executed actions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+BUNDLED_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "dexart-bucket-small"
+"""The checkpoint kf-eval and `make demo` use when none is named (in the source tree)."""
+DEFAULT_SEED = 100_000
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _check_instances(env_id: str, instances: str | None) -> None:
+    from koopmanflow.envs.registry import check_env_id, family
+
+    check_env_id(env_id)
+    if instances is not None and family(env_id) != "dexart":
+        raise ValueError(f"--instances applies to dexart-* tasks only (they have seen / unseen object sets); "
+                         f"{env_id} has none")
+
+
+def _training_summary(ckpt: Path) -> dict[str, Any]:
+    try:
+        cfg = json.loads((ckpt / "config.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return {"name": cfg.get("name"), "training": cfg.get("training", {}),
+            "method": (cfg.get("model") or {}).get("method")}
+
+
+def _start_server(ckpt: Path, nfe: int | None, threads: int, timeout: float = 120.0):
+    """kf-serve on a free loopback port; returns (process, endpoint) once it prints that it serves."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cmd = [str(Path(sys.executable).parent / "kf-serve"), "--ckpt", str(ckpt), "--listen", ep,
+           "--threads", str(threads)]
+    if nfe:
+        cmd += ["--nfe", str(nfe)]
+    env = dict(os.environ, RERUN_ANALYTICS="false", PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    t0, lines = time.monotonic(), []
+    while True:
+        line = proc.stdout.readline()
+        if line:
+            lines.append(line)
+            if line.startswith("kf-serve: serving"):
+                break
+        elif proc.poll() is not None:
+            raise RuntimeError(f"kf-serve exited ({proc.returncode}) before serving:\n{''.join(lines)}")
+        if time.monotonic() - t0 > timeout:
+            proc.kill()
+            raise RuntimeError(f"kf-serve did not start serving in {timeout:.0f} s:\n{''.join(lines)}")
+    # keep reading its output so it never blocks on a full pipe
+    import threading
+    threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
+    return proc, ep
+
+
+def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: int | None = None,
+             instances: str | None = None, seed: int = DEFAULT_SEED, video: str | None = None, serve: bool = False,
+             threads: int = 1, max_steps: int | None = None, progress: bool = True) -> dict[str, Any]:
+    """Run the episodes and return the result record (what ``--json`` writes)."""
+    from .cli import make_env
+    from .runner import run_episodes
+
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    if nfe is not None and nfe < 1:
+        raise ValueError(f"--nfe must be >= 1, got {nfe}")
+    _check_instances(env_id, instances)
+    ckpt = Path(ckpt) if ckpt else BUNDLED_CKPT
+    if not (ckpt / "config.json").exists() and (ckpt / "ckpt" / "config.json").exists():
+        ckpt = ckpt / "ckpt"  # a kf-train run directory
+    if not (ckpt / "config.json").exists():
+        raise ValueError(f"no checkpoint at {ckpt} (expected a folder with config.json and model.safetensors, "
+                         "as kf-train writes)")
+    env = make_env(env_id, instances, render=bool(video))
+    server = None
+    t0 = time.perf_counter()
+    try:
+        if serve:
+            from koopmanflow.protocol import TransportSettings
+
+            from .policy_client import PolicyClient
+
+            server, ep = _start_server(ckpt, nfe, threads)
+            source = PolicyClient.connect(None, settings=TransportSettings(connect=[ep], listen=[]), timeout=5.0,
+                                          connect_timeout=60.0)
+        else:
+            from koopmanflow.server.local_policy import LocalPolicy
+
+            from .inprocess import InProcessSource
+
+            policy = LocalPolicy.load(ckpt, nfe=nfe, threads=threads)
+            policy.warmup()
+            source = InProcessSource(policy)
+        try:
+            summary = run_episodes(env, source, episodes=episodes, seed=seed, nfe=nfe, video_dir=video,
+                                   env_id=env_id, progress=progress, max_steps=max_steps,
+                                   timeout=5.0 if serve else 60.0)
+        finally:
+            if serve:
+                source.close()
+    finally:
+        env.close()
+        if server is not None:
+            server.send_signal(signal.SIGINT)
+            try:
+                server.wait(30)
+            except subprocess.TimeoutExpired:
+                server.kill()
+    md = source.metadata
+    per = [{"seed": r.seed, "success": r.success, "ever_success": r.ever_success, "length": r.steps,
+            "return": r.reward, "actions_sha1": r.actions_sha1} for r in summary.per_episode]
+    n_ok = sum(p["success"] for p in per)
+    return {
+        "command": shlex.join(["kf-eval", *sys.argv[1:]]) if Path(sys.argv[0]).name == "kf-eval" else None,
+        "ckpt": str(ckpt), "checkpoint": _training_summary(ckpt), "policy": md.name, "env": env_id,
+        "instances": instances or ("seen" if env_id.startswith("dexart-") else None),
+        "nfe": int(nfe or md.default_nfe), "seed": seed, "episodes": episodes,
+        "mode": "served" if serve else "in-process", "success_rate": n_ok / len(per),
+        "successes": n_ok, "ever_success_rate": summary.ever_success_rate,
+        "mean_length": summary.mean_length, "max_steps": max_steps,
+        "latency_ms": summary.latency_ms, "holds": summary.holds, "clipped": summary.clipped,
+        "failures": summary.failures, "wall_s": round(time.perf_counter() - t0, 2), "per_episode": per,
+    }
+
+
+def summary_line(r: dict[str, Any]) -> str:
+    inst = f" ({r['instances']})" if r.get("instances") else ""
+    return (f"kf-eval: {r['env']}{inst} with {r['policy']} at NFE {r['nfe']}, {r['mode']}: success "
+            f"{r['successes']}/{r['episodes']} = {r['success_rate']:.0%} (at some step {r['ever_success_rate']:.0%}), "
+            f"length mean {r['mean_length']:.1f}, seeds {r['seed']}..{r['seed'] + r['episodes'] - 1}, "
+            f"{r['wall_s']:.0f} s")
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Written to a temporary file and renamed: a file at ``path`` is always whole."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    os.replace(tmp, p)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="kf-eval", description="Closed-loop success of a checkpoint on an env "
+                                 "(the client's runner and executor, the policy in process or served).")
+    ap.add_argument("--ckpt", default=None, metavar="DIR",
+                    help=f"checkpoint or kf-train run directory (default: the bundled {BUNDLED_CKPT.name})")
+    ap.add_argument("--env", required=True, help="env id, e.g. dexart-bucket, dexart-laptop, metaworld-drawer-open")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--nfe", type=int, default=None, help="function evaluations per chunk (default: the checkpoint's)")
+    ap.add_argument("--instances", choices=["seen", "unseen"], default=None,
+                    help="dexart object instances (default: seen)")
+    ap.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                    help=f"seed of the first episode, then seed+1, ... (default {DEFAULT_SEED}, far from kf-collect's)")
+    ap.add_argument("--json", default=None, metavar="PATH", help="write the result record here")
+    ap.add_argument("--video", default=None, metavar="DIR", help="one GIF per episode")
+    ap.add_argument("--serve", action="store_true",
+                    help="start kf-serve on a free 127.0.0.1 port and run the episodes through Zenoh")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads of the policy (default 1)")
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="cut every episode after this many steps (quick checks; success is then judged there)")
+    ap.add_argument("--no-progress", action="store_true")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("RERUN_ANALYTICS", "false")
+    try:
+        r = evaluate(a.ckpt, a.env, episodes=a.episodes, nfe=a.nfe, instances=a.instances, seed=a.seed,
+                     video=a.video, serve=a.serve, threads=a.threads, max_steps=a.max_steps,
+                     progress=not a.no_progress)
+    except (ValueError, RuntimeError, KeyError) as e:
+        print(f"kf-eval: error: {e}", file=sys.stderr)
+        return 2
+    if a.json:
+        write_json(a.json, r)
+    print(summary_line(r), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,86 @@
+"""The training shortcuts change no value and no gradient: the point-cloud encoder's selected-point
+backward, the value-last cross-attention and the batched teacher, each against the plain computation."""
+
+import copy
+
+import torch
+
+from koopmanflow.policy.config import get_preset
+from koopmanflow.policy.dit import Attention
+from koopmanflow.policy.ema import EMA
+from koopmanflow.policy.encoders import PointCloudEncoder
+from koopmanflow.policy.losses import fused_loss
+from koopmanflow.policy.model import KoopmanFlowNet
+
+SPEC = {"agent_pos": {"shape": [7]}, "point_cloud": {"shape": [64, 3]}}
+
+
+def _grads(module):
+    return [p.grad.clone() for p in module.parameters() if p.grad is not None]
+
+
+def _close(a, b, rtol=1e-4):
+    assert len(a) == len(b) and len(a) > 0
+    for x, y in zip(a, b):
+        scale = y.abs().max().clamp_min(1e-8)
+        assert ((x - y).abs().max() / scale) < rtol
+
+
+def test_selected_point_backward_matches_the_full_backward():
+    torch.manual_seed(0)
+    enc = PointCloudEncoder((16, 24), 32, 8)
+    pc = torch.rand(5, 2, 64, 3) * 2 - 1
+    w1, w2 = torch.randn(5, 2, 32), torch.randn(5, 16, 32)
+    out = {}
+    for on in (False, True):
+        enc.zero_grad()
+        enc.selected_backward = on
+        g, t = enc(pc)
+        ((g * w1).sum() + (t * w2).sum()).backward()
+        out[on] = (g.detach(), t.detach(), _grads(enc))
+    torch.testing.assert_close(out[True][0], out[False][0])
+    torch.testing.assert_close(out[True][1], out[False][1])
+    _close(out[True][2], out[False][2])
+    assert enc.mlp[0].weight.grad.abs().sum() > 0  # the gradient reaches the first layer
+
+
+def test_value_last_cross_attention_matches_sdpa():
+    torch.manual_seed(1)
+    att = Attention(32, 4, cross=True)
+    x, ctx = torch.randn(3, 4, 32, requires_grad=True), torch.randn(3, 20, 32, requires_grad=True)
+    w = torch.randn(3, 4, 32)
+    out = {}
+    for train in (False, True):  # eval: scaled_dot_product_attention; train: the rearranged form
+        att.train(train)
+        att.zero_grad()
+        x.grad = ctx.grad = None
+        y = att(x, ctx)
+        (y * w).sum().backward()
+        out[train] = (y.detach(), x.grad.clone(), ctx.grad.clone(), _grads(att))
+    for a, b in zip(out[True][:3], out[False][:3]):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    _close(out[True][3], out[False][3])
+
+
+def test_fused_loss_with_and_without_shortcuts_agree():
+    p = get_preset("tiny")
+    torch.manual_seed(2)
+    model = KoopmanFlowNet(p.model, SPEC, 5).train()
+    # a trained-looking model: non-zero readouts and gates, so every path carries gradient
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(0.05 * torch.randn_like(prm))
+    teacher = EMA(model).model
+    obs = {"agent_pos": torch.randn(16, 2, 7), "point_cloud": torch.rand(16, 2, 64, 3) * 2 - 1}
+    x1 = torch.randn(16, 4, 5).clamp(-1, 1)
+    res = {}
+    for on in (False, True):
+        m = copy.deepcopy(model).set_training_shortcuts(on)
+        tc = copy.deepcopy(p.train)
+        tc.shortcuts = on
+        total, parts = fused_loss(m, teacher, obs, x1, tc, torch.Generator().manual_seed(3))
+        total.backward()
+        res[on] = (float(total.detach()), parts, _grads(m))
+    assert abs(res[True][0] - res[False][0]) < 1e-5 * abs(res[False][0])
+    assert res[True][1].keys() == res[False][1].keys() and {"ct", "ct_inv", "var_flow"} <= set(res[True][1])
+    _close(res[True][2], res[False][2], rtol=1e-3)
