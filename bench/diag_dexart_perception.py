@@ -124,20 +124,28 @@ def main() -> int:
         # the same observation pair unmixed: the policy's own accuracy at t
         own = rt.predict({"agent_pos": buf.data["agent_pos"][starts[B][:, None] + hist], "point_cloud": pc}, nfe=1,
                          seeds=list(range(a.pairs)))["actions"][:, 0, :3].astype(np.float64)
+        # steps: the command's change from the last one (the absolute command is mostly the hand's own place)
+        pA = buf.data["action"][starts[A] + max(t - 1, 0)][:, :3].astype(np.float64)
+        pB = buf.data["action"][starts[B] + max(t - 1, 0)][:, :3].astype(np.float64)
         per_axis = []
         for ax in range(3):
             X = np.stack([aA[:, ax], aB[:, ax], np.ones(a.pairs)], 1)
             coef, *_ = np.linalg.lstsq(X, pred[:, ax], rcond=None)
+            Xd = np.stack([aA[:, ax] - pA[:, ax], aB[:, ax] - pB[:, ax], np.ones(a.pairs)], 1)
+            cd, *_ = np.linalg.lstsq(Xd, pred[:, ax] - pA[:, ax], rcond=None)
             per_axis.append({"weight_state_episode": float(coef[0]), "weight_cloud_episode": float(coef[1]),
-                             "spread_of_expert_action": float(np.std(aB[:, ax]))})
+                             "step_weight_state_episode": float(cd[0]), "step_weight_cloud_episode": float(cd[1]),
+                             "spread_of_expert_action": float(np.std(aB[:, ax])),
+                             "spread_of_expert_step": float(np.std(aB[:, ax] - pB[:, ax]))})
         res["counterfactual"][str(t)] = {"axes": per_axis,
                                          "own_obs_rmse": float(np.sqrt(((own - aB) ** 2).mean())),
                                          "mixed_vs_state_episode_rmse": float(np.sqrt(((pred - aA) ** 2).mean())),
                                          "mixed_vs_cloud_episode_rmse": float(np.sqrt(((pred - aB) ** 2).mean()))}
         w = res["counterfactual"][str(t)]["axes"]
-        print(f"t={t}: weight on the cloud's episode x {w[0]['weight_cloud_episode']:.2f} y {w[1]['weight_cloud_episode']:.2f}"
-              f" z {w[2]['weight_cloud_episode']:.2f}; on the state's episode x {w[0]['weight_state_episode']:.2f} "
-              f"y {w[1]['weight_state_episode']:.2f} z {w[2]['weight_state_episode']:.2f}; own-obs base error "
+        fmt = lambda key: " ".join(f"{v[key]:.2f}" for v in w)  # noqa: E731
+        print(f"t={t}: commands' weight (x y z) on the cloud's episode {fmt('weight_cloud_episode')}, on the state's "
+              f"{fmt('weight_state_episode')}; steps' weight on the cloud's {fmt('step_weight_cloud_episode')}, on the "
+              f"state's {fmt('step_weight_state_episode')}; own-obs base error "
               f"{res['counterfactual'][str(t)]['own_obs_rmse']:.4f} (action units)", flush=True)
     res["date"] = time.strftime("%Y-%m-%d %H:%M")
     out = Path(a.out)

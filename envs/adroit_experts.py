@@ -37,7 +37,7 @@ Phases (targets are computed from the handle's / door's current pose, so they fo
 Seeded variety: each episode draws small offsets of the grip point along the bar and of the
 approach height, so demonstrations are not identical for identical layouts.
 
-Measured (bench/adroit_door_expert.py, results/adroit_door_expert.json): see the README; about
+Measured (bench/adroit_door_expert.py, results/adroit_door_expert.json): see docs/envs.md; about
 95% success within the env's 200-step horizon, most episodes succeed after 125-190 steps.
 """
 from __future__ import annotations

@@ -4,9 +4,10 @@ Why: every simulated env of the project observes a world-frame point cloud the w
 render metric depth from one or more fixed cameras, back-project each pixel, crop to the
 workspace box, farthest-point sample to a fixed count. One class does this for all envs.
 
-Rendering uses EGL with shadows and offscreen multisampling off (PLATFORM.md: shadows cost
-~32 ms a frame, ~1 ms without), so the caller must set ``MUJOCO_GL=egl`` before importing
-mujoco; this module sets it when it is unset. Back-projection, with f = (H/2) / tan(fovy/2):
+Rendering uses EGL with shadows and offscreen multisampling off (measured on the software-EGL
+development machine: shadows cost ~32 ms a frame, ~1 ms without), so the caller must set
+``MUJOCO_GL=egl`` before importing mujoco; this module sets it when it is unset.
+Back-projection, with f = (H/2) / tan(fovy/2):
 
     p_cam = (( u + 0.5 - W/2) d / f,  -(v + 0.5 - H/2) d / f,  -d)     (camera looks along -z)
     p_world = cam_xmat @ p_cam + cam_xpos

@@ -1,10 +1,10 @@
 """The dexterous hand of the dexart-* tasks: the Adroit hand of gymnasium-robotics on a 6-DoF base.
 
 Why text composition: the Adroit files ``<include>`` inside ``<body>``, which dm_control.mjcf
-cannot load (PLATFORM.md), so the scene XML is written here by pasting the included files into
+cannot load, so the scene XML is written here by pasting the included files into
 one string with absolute mesh/texture folders, then compiled with ``mujoco.MjModel.from_xml_string``.
 
-Changes to the stock relocate hand, all from PLATFORM.md's feasibility probe:
+Changes to the stock relocate hand, all found in a feasibility probe of the hand in MuJoCo:
 - ``gravcomp="1"`` on the forearm and every hand body (the stock base sags under gravity);
 - ``position`` actuators on the base: slides kp 3000 with joint damping 150, hinges kp 300 with
   damping 20 (the stock affine actuators settle at 2.5x their control);
@@ -45,7 +45,7 @@ FINGERTIP_SITES = ("S_fftip", "S_mftip", "S_rftip", "S_lftip", "S_thtip")
 
 @dataclass(frozen=True)
 class HandConfig:
-    """Base actuator gains (PLATFORM.md's values that worked)."""
+    """Base actuator gains (the values that worked in the feasibility probe)."""
 
     slide_kp: float = 3000.0
     slide_damping: float = 150.0

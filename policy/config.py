@@ -5,7 +5,7 @@ Presets: ``tiny`` (tests, seconds), ``small`` (2 CPU cores, <= 30 min on 100 dem
 (the paper's scale, ~224M parameters). A preset name may carry a method suffix:
 ``small:fm``, ``small:cfm``, ``small:mlp_readout``.
 
-Where the paper is silent the value is ours (marked "ours" below), following ../shared/DESIGN.md.
+Where the paper is silent the value is ours (marked "ours" below; docs/model.md lists these choices).
 """
 
 from __future__ import annotations
@@ -145,6 +145,10 @@ class TrainConfig:
     ckpt_every: int = 200
     seed: int = 0
     num_threads: int = 2
+    state_noise: float = 0.0
+    """std of Gaussian noise added to the normalised ``agent_pos`` of every training sample (ours; 0: none).
+    Against a policy that continues its own past motion (read from the state history) instead of reading
+    the scene: with the fine detail of the state blurred, the point cloud is what tells demos apart."""
     shortcuts: bool = True
     """exact rearrangements of the training step (the same values and gradients up to float rounding):
     selected-point backward in the point-cloud encoder, value-last cross-attention, the teacher's two
@@ -157,6 +161,8 @@ class TrainConfig:
             raise ConfigError(f"teacher_dt must be 'same' or 'zero', got {self.teacher_dt!r}")
         if self.fm_t_dist not in ("uniform", "beta"):
             raise ConfigError(f"fm_t_dist must be 'uniform' or 'beta', got {self.fm_t_dist!r}")
+        if self.state_noise < 0:
+            raise ConfigError(f"state_noise must be >= 0, got {self.state_noise}")
         if self.batch_size < 2:
             raise ConfigError(f"batch_size must be >= 2, got {self.batch_size}")
         return self

@@ -59,7 +59,7 @@ def energy_mask(amplitude: torch.Tensor, alpha: float, T: int) -> torch.Tensor:
 class FourierFilter(nn.Module):
     """RFFT along the physical step axis tau with a frequency mask from dataset-averaged amplitudes.
 
-    Spectrum averaging (ours, written down as the issue asks): in training mode every forward pass
+    Spectrum averaging (ours; the paper does not say how): in training mode every forward pass
     measures the amplitude |RFFT(h_in)| averaged over batch and channels (one mask shared by all
     channels, as Koopa does) and folds it into an exponential moving average (momentum 0.99; the first
     batches use a plain running mean, so early values are not biased to the init). The mask is

@@ -16,8 +16,10 @@ the same X_0 for X_t and X_t'; the EMA teacher gives
         lambda_temporal |v_inv - v_inv_ema(X_t', t')|                   (across flow time)
       + lambda_temporal |d_tau v_inv - d_tau v_inv_ema(X_t', t')|       (change rate along tau)
       + lambda_spatial  |v_inv - mean_batch(v_inv)|                     (batch mean held fixed: ours)
-The model is conditioned on dt as its event variable: FM samples get dt = 0, CT samples their dt,
-and the teacher at t' the same dt. Every |.|^2 and |.| is a mean over elements.
+The model is conditioned on dt as its event variable: FM samples get dt = 0, CT samples their dt.
+The EMA teacher (in v_target, L_decoupled and L_reg) sees dt = 0 by default (``train.teacher_dt =
+"zero"``: the instantaneous flow field, as the paper writes v_ema(X_t', t') without dt); with
+``train.teacher_dt = "same"`` it sees the student's dt. Every |.|^2 and |.| is a mean over elements.
 """
 
 from __future__ import annotations

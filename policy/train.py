@@ -111,6 +111,9 @@ def train_step(loss_mod: nn.Module, model: KoopmanFlowNet, ema: EMA, opt: torch.
         rng = np.random.default_rng([tc.seed, step, rank])
         gen = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**62)))
         obs, x1 = _to_torch(sampler.sample(tc.batch_size, rng), norm, device)
+        if tc.state_noise > 0 and "agent_pos" in obs:  # augmentation: the proprioceptive history made coarser
+            noise = torch.from_numpy(rng.standard_normal(obs["agent_pos"].shape).astype(np.float32)).to(device)
+            obs["agent_pos"] = obs["agent_pos"] + tc.state_noise * noise
         if device != "cpu":
             gen = torch.Generator(device=device).manual_seed(int(rng.integers(2**62)))
     total, parts = loss_mod(ema.model, obs, x1, tc, gen)

@@ -1,7 +1,7 @@
 """Versioned message types of the wire: meta, act request, act reply, error, stats.
 
 Every message is one msgpack map with ``v`` (protocol version) and ``type``; see
-../README.md ("Wire protocol") for the field tables. Parsers check versions first, then types,
+docs/protocol.md for the field tables. Parsers check versions first, then types,
 then each field, and raise :class:`ProtocolError` with the code a server replies with.
 """
 

@@ -37,14 +37,18 @@ def run_router(listen: list[str] | None, stop: threading.Event, config_file: str
     print("kf-router: stopped", flush=True)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kf-router", description="A Zenoh router for kf-serve / kf-client in "
                                  "client mode.")
     ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                     help=f"repeatable; default {DEFAULT_LISTEN}")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE")
     ap.add_argument("--low-latency", action="store_true")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

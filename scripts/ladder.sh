@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The ladder: KoopmanFlow (NFE 1), cfm (NFE 1) and fm (NFE 10) trained on the same demonstrations with
+# the same budget (steps x batch) and evaluated with kf-eval, one cell per (task, method).
+#   1. kf-collect the demonstrations (data/<task>.zarr; skipped when present)
+#   2. kf-train each method (runs/ladder/<task>-<method>; resumable: a cut run continues)
+#   3. kf-eval the run's last checkpoint, 50 episodes from seed 100000 (results/ladder/<task>-<method>.json)
+# Every stage prints how long it took here. Re-running skips finished stages, so it can be cut and resumed.
+#   TASKS="metaworld-drawer-open dexart-laptop" METHODS="koopmanflow cfm fm" STEPS=3000 scripts/ladder.sh
+set -euo pipefail
+BIN=${BIN:-.venv/bin}
+export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false
+TASKS=${TASKS:-"metaworld-drawer-open metaworld-door-open metaworld-button-press-topdown metaworld-plate-slide metaworld-window-open metaworld-lever-pull dexart-laptop adroit-door"}
+METHODS=${METHODS:-"koopmanflow cfm fm"}
+CONFIG=${CONFIG:-small}
+STEPS=${STEPS:-3000}
+EPISODES=${EPISODES:-50}
+SET=${SET:-"model.alpha=0.8 model.n_obs_steps=1"}  # the project's defaults for these tasks (docs/model.md)
+NICE=${NICE:-nice -n 5}
+mkdir -p data runs/ladder results/ladder
+
+demos_for() {  # the paper's demonstration counts: 10 for MetaWorld and Adroit, 100 for DexArt
+  case "$1" in dexart-*) echo 100 ;; *) echo 10 ;; esac
+}
+stage() {  # stage NAME CMD...: run and print its wall time
+  local name=$1; shift
+  local t0=$(date +%s)
+  echo "== $name"
+  "$@"
+  echo "   $name: $(( $(date +%s) - t0 )) s"
+}
+
+for task in $TASKS; do
+  data=data/${task#metaworld-}.zarr
+  [ -d "$data" ] || stage "collect $task" $NICE "$BIN/kf-collect" --env "$task" --episodes "$(demos_for "$task")" \
+    --out "$data" --seed 1000
+  for method in $METHODS; do
+    cfg=$CONFIG; [ "$method" = koopmanflow ] || cfg=$CONFIG:$method
+    run=runs/ladder/$task-$method
+    sets=(); for s in $SET; do sets+=(--set "$s"); done
+    if [ ! -f "$run/done" ]; then
+      stage "train $task $method" $NICE "$BIN/kf-train" --data "$data" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
+        --name "$task-$method" --out "$run" --no-progress
+      touch "$run/done"
+    fi
+    insts=seen; case "$task" in dexart-*) insts="seen unseen" ;; esac
+    for inst in $insts; do
+      out=results/ladder/$task-$method.json; iflag=()
+      case "$task" in dexart-*) out=results/ladder/$task-$method-$inst.json; iflag=(--instances "$inst") ;; esac
+      [ -f "$out" ] || stage "eval $task $method $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$task" \
+        --episodes "$EPISODES" "${iflag[@]}" --json "$out" --no-progress
+    done
+  done
+done
+echo "ladder done: results/ladder/"
