@@ -12,6 +12,8 @@
    demonstration A with the point clouds of demonstration B. Its first action's base dims (ARTx, ARTy,
    ARTz) are regressed on the expert's actions of A and of B at t: a policy that reads the scene follows B
    (weight on B near 1), one that continues its own motion from proprioception follows A.
+3. The state -> command gain (d commanded base target / d recorded base position, 1 cm moves): near 0
+   for a policy that reads the scene and corrects, near 1 for one that copies its own position.
 """
 
 from __future__ import annotations
@@ -147,6 +149,30 @@ def main() -> int:
               f"{fmt('weight_state_episode')}; steps' weight on the cloud's {fmt('step_weight_cloud_episode')}, on the "
               f"state's {fmt('step_weight_state_episode')}; own-obs base error "
               f"{res['counterfactual'][str(t)]['own_obs_rmse']:.4f} (action units)", flush=True)
+    # 3. the state -> command gain: move the hand's recorded base position by 1 cm (every history step) and
+    #    see how far the commanded base target moves. A policy that reads the object keeps its target (gain
+    #    near 0: it pulls the hand back); one that copies its own position moves it along (gain near 1: no
+    #    restoring force, so closed-loop errors are never corrected).
+    from koopmanflow.envs import make_env
+
+    env = make_env(a.env)
+    u = env.unwrapped
+    half = (u.model.actuator_ctrlrange[:3, 1] - u.model.actuator_ctrlrange[:3, 0]) / 2
+    env.close()
+    res["state_gain"] = {}
+    for t in a.steps:
+        G = np.zeros(3)
+        eps = range(min(n, 10))
+        for ep in eps:
+            hist = np.clip(t + np.arange(-S + 1, 1), 0, None) + starts[ep]
+            obs = {"agent_pos": np.repeat(buf.data["agent_pos"][hist][None], 4, 0).copy(),
+                   "point_cloud": np.repeat(buf.data["point_cloud"][hist][None], 4, 0)}
+            for d in range(3):
+                obs["agent_pos"][d + 1, :, d] += 0.01
+            cmd = rt.predict(obs, nfe=1, seeds=[0] * 4)["actions"][:, 0, :3] * half  # metres of joint target
+            G += np.array([(cmd[d + 1, d] - cmd[0, d]) / 0.01 for d in range(3)]) / len(eps)
+        res["state_gain"][str(t)] = G.round(3).tolist()
+        print(f"t={t}: d command / d position (x y z) {G.round(2).tolist()}", flush=True)
     res["date"] = time.strftime("%Y-%m-%d %H:%M")
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,5 @@
 # A Zenoh router, one policy server and one sim client, all in client mode through the router.
-#   CKPT=./ckpts/bucket docker compose -f docker/compose.yaml up --build
+#   docker compose -f docker/compose.yaml up --build      (the bundled checkpoint; CKPT=path/to/ckpt for another)
 # Scale the servers with `--scale server=2`: replicas share the key, clients fail over between them.
 services:
   router:
@@ -9,7 +9,7 @@ services:
   server:
     build: { context: .., dockerfile: docker/Dockerfile.server }
     command: ["--ckpt", "/ckpt", "--mode", "client", "--connect", "tcp/router:7447"]
-    volumes: ["${CKPT:-../ckpts/bucket}:/ckpt:ro"]
+    volumes: ["${CKPT:-../checkpoints/dexart-bucket-small}:/ckpt:ro"]
     depends_on: [router]
   client:
     build: { context: .., dockerfile: docker/Dockerfile.client, args: { EXTRAS: "[envs]" } }

@@ -91,7 +91,9 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
     """One step's total loss and its parts. obs and x1 normalised; x1 (B, T, A).
     With ``cfg.shortcuts`` the teacher's two evaluations (at X_t' and at X_t) run as one batched call."""
     B, dev = x1.shape[0], x1.device
-    n_ct = split_batch(B, cfg.r_ct)
+    # without L_CT (the ablation train.use_ct=false) the whole batch trains as FM: the CT slice's other
+    # terms (L_decoupled, L_reg) are defined on its (t, t + dt) pairs and go with it
+    n_ct = split_batch(B, cfg.r_ct) if cfg.use_ct else 0
     x0 = torch.randn(x1.shape, generator=gen, device=dev)
 
     # FM part: t from the configured distribution, dt = 0
@@ -124,8 +126,7 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
                 te2 = teacher.velocity(x_t2, t2_ct, dt_te, tc, ttok)
                 te1 = teacher.velocity(xt_c, t_ct, dt_te, tc, ttok) if (model.has_hkffn and cfg.use_decoupled) else None
             target = ct_target(xt_c, t_ct, x_t2, t2_ct, te2.v)
-        if cfg.use_ct:
-            parts["ct"] = F.mse_loss(out.v[:n_ct], target)
+        parts["ct"] = F.mse_loss(out.v[:n_ct], target)
         if model.has_hkffn:
             v_inv, v_var = out.v_inv[:n_ct], out.v_var[:n_ct]
             if cfg.use_decoupled:

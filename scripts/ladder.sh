@@ -14,7 +14,8 @@ METHODS=${METHODS:-"koopmanflow cfm fm"}
 CONFIG=${CONFIG:-small}
 STEPS=${STEPS:-3000}
 EPISODES=${EPISODES:-50}
-SET=${SET:-"model.alpha=0.8 model.n_obs_steps=1"}  # the project's defaults for these tasks (docs/model.md)
+SET=${SET:-"model.alpha=0.8"}                           # every task (docs/model.md: T = 4 needs alpha 0.8)
+SET_DEXART=${SET_DEXART:-"train.state_noise=0.15"}      # dexart's absolute base targets (docs/training.md)
 NICE=${NICE:-nice -n 5}
 mkdir -p data runs/ladder results/ladder
 
@@ -37,6 +38,7 @@ for task in $TASKS; do
     cfg=$CONFIG; [ "$method" = koopmanflow ] || cfg=$CONFIG:$method
     run=runs/ladder/$task-$method
     sets=(); for s in $SET; do sets+=(--set "$s"); done
+    case "$task" in dexart-*) for s in $SET_DEXART; do sets+=(--set "$s"); done ;; esac
     if [ ! -f "$run/done" ]; then
       stage "train $task $method" $NICE "$BIN/kf-train" --data "$data" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
         --name "$task-$method" --out "$run" --no-progress

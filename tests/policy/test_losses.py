@@ -144,12 +144,18 @@ def test_switches_drop_terms():
     model = KoopmanFlowNet(p.model, SPEC, 3)
     teacher = EMA(model).model
     obs, x1 = {"agent_pos": torch.randn(10, 2, 5)}, torch.randn(10, 4, 3)
-    for flag, gone in (("use_ct", {"ct"}), ("use_decoupled", {"ct_inv", "inv_cross", "var_flow"}),
+    for flag, gone in (("use_ct", {"ct", "ct_inv", "inv_cross", "var_flow", "temp_diff"}), ("use_decoupled", {"ct_inv", "inv_cross", "var_flow"}),
                        ("use_reg", {"temp_diff", "change_rate", "spatial"})):
         cfg = get_preset("tiny").train
         setattr(cfg, flag, False)
         _, parts = fused_loss(model, teacher, obs, x1, cfg)
         assert not (gone & set(parts)) and "fm" in parts
+    # without L_CT every sample trains as FM: the loss is the FM loss of the whole batch, none dropped
+    cfg = get_preset("tiny").train
+    cfg.use_ct = False
+    g = torch.Generator().manual_seed(5)
+    total, parts = fused_loss(model, teacher, obs, x1, cfg, g)
+    assert set(parts) == {"fm"} and total.item() == pytest.approx(parts["fm"])
     pf = get_preset("tiny:fm")
     fm = KoopmanFlowNet(pf.model, SPEC, 3)
     _, parts = fused_loss(fm, EMA(fm).model, obs, x1, pf.train)

@@ -22,3 +22,9 @@ def test_compose_services_use_client_mode_through_the_router():
     for svc in ("router:", "server:", "client:"):
         assert svc in text
     assert text.count('"--mode", "client"') == 2 and text.count("tcp/router:7447") == 2
+
+
+def test_compose_default_checkpoint_is_the_bundled_one():
+    text = (ROOT / "docker" / "compose.yaml").read_text()
+    default = re.search(r"\$\{CKPT:-([^}]+)\}", text).group(1)
+    assert (ROOT / "docker" / default / "config.json").exists(), default  # relative to docker/
