@@ -1,6 +1,6 @@
 """`kf-client`: run episodes of an env against a served policy and print a summary.
 
-    kf-client --env dexart-bucket --episodes 10 [--connect tcp/HOST:7447] [--key kf/bucket] [--json out.json]
+    kf-client --env dexart-bucket --episodes 10 [--connect tcp/HOST:7447] [--key kf/dexart-bucket] [--json out.json]
               [--rerun off|spawn|serve[:PORT]|connect[:URL]|save:PATH.rrd]
 
 A thin layer over :func:`run_client`, which tests call directly.

@@ -1,6 +1,6 @@
 """`PolicyEnv`: any Gymnasium env (sim or a robot adapter) driven by a served policy.
 
-    env = PolicyEnv(make_env("dexart-bucket"), PolicyClient.connect("kf/bucket"))
+    env = PolicyEnv(make_env("dexart-bucket"), PolicyClient.connect("kf/dexart-bucket"))
     obs, info = env.reset(seed=0)
     while True:
         obs, reward, terminated, truncated, info = env.step()   # the policy picks the action

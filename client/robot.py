@@ -4,7 +4,7 @@ Write a class like `RobotEnv` below for your robot (no koopmanflow code changes)
 
     from koopmanflow.client import PolicyClient
     from koopmanflow.client.gym_wrapper import PolicyEnv
-    env = PolicyEnv(MyRobotEnv(...), PolicyClient.connect("kf/bucket", settings=...), timeout=0.05)
+    env = PolicyEnv(MyRobotEnv(...), PolicyClient.connect("kf/dexart-bucket", settings=...), timeout=0.05)
     obs, info = env.reset()
     while not done: obs, r, terminated, truncated, info = env.step()
 

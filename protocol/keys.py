@@ -85,6 +85,6 @@ def parse_policy_key(key: str) -> tuple[PolicyKeys, str | None]:
         parts = parts[:-2]
     if len(parts) < 2:
         raise ValueError(
-            f"key {key!r} must be '<prefix>/<policy>' (e.g. 'kf/bucket') or '<prefix>/<policy>/act/<replica>'"
+            f"key {key!r} must be '<prefix>/<policy>' (e.g. 'kf/dexart-bucket') or '<prefix>/<policy>/act/<replica>'"
         )
     return PolicyKeys(policy=parts[-1], prefix="/".join(parts[:-1])), replica
