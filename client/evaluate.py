@@ -30,6 +30,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -85,7 +86,6 @@ def _start_server(ckpt: Path, nfe: int | None, threads: int, timeout: float = 12
             proc.kill()
             raise RuntimeError(f"kf-serve did not start serving in {timeout:.0f} s:\n{''.join(lines)}")
     # keep reading its output so it never blocks on a full pipe
-    import threading
     threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
     return proc, ep
 

@@ -22,6 +22,15 @@ def zenoh_config(settings: TransportSettings) -> zenoh.Config:
     return cfg
 
 
+def listening_on(settings: TransportSettings) -> str:
+    """The listen endpoints a session opened with ``settings`` uses (flags, else the config file, else
+    the fallback), for start-up lines."""
+    eps = json.loads(zenoh_config(settings).get_json("listen/endpoints"))
+    if isinstance(eps, dict):  # Zenoh's per-mode form
+        eps = eps.get(settings.mode, [])
+    return ", ".join(eps) or "nowhere"
+
+
 def open_session(settings: TransportSettings) -> zenoh.Session:
     """Open a session; raises RuntimeError saying which endpoint / mode failed and what to check."""
     try:

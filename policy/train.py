@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn as nn
+from torch.profiler import record_function
 
 from .checkpoint import CheckpointError, load_train_state, read_train_meta, save_checkpoint, save_train_state
 from .config import ConfigError, Preset, get_preset, override, to_dict
@@ -105,8 +106,6 @@ def train_step(loss_mod: nn.Module, model: KoopmanFlowNet, ema: EMA, opt: torch.
     """One optimiser step of kf-train (without the learning-rate schedule): draw the batch of step
     ``step`` (seeded by (seed, step, rank)), the fused loss, backward, clip, AdamW, EMA. The parts are
     labelled for torch.profiler (``kf/...``; bench/train_speed.py reads the shares from them)."""
-    from torch.profiler import record_function
-
     with record_function("kf/data"):
         rng = np.random.default_rng([tc.seed, step, rank])
         gen = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**62)))

@@ -20,11 +20,9 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 def run_router(listen: list[str] | None, stop: threading.Event, config_file: str | None = None,
                low_latency: bool = False, on_ready=None) -> None:
     """Run a router until ``stop`` is set. No ``listen``: the config file's endpoints, else DEFAULT_LISTEN."""
-    from koopmanflow.client.session import open_session
+    from koopmanflow.client.session import listening_on, open_session
 
-    from .serve import listening_on
-
-    settings = TransportSettings(mode="router", listen=list(listen) or None, config_file=config_file,
+    settings = TransportSettings(mode="router", listen=list(listen) if listen else None, config_file=config_file,
                                  low_latency=low_latency, fallback_listen=[DEFAULT_LISTEN])
     session = open_session(settings)
     try:

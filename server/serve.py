@@ -51,21 +51,9 @@ class ServeArgs:
                                  fallback_listen=[DEFAULT_LISTEN] if self.mode == "peer" else None)
 
 
-def listening_on(settings: TransportSettings) -> str:
-    """The listen endpoints the session is opened with (flags, else config file, else the fallback)."""
-    import json
-
-    from koopmanflow.client.session import zenoh_config
-
-    eps = json.loads(zenoh_config(settings).get_json("listen/endpoints"))
-    if isinstance(eps, dict):  # Zenoh's per-mode form
-        eps = eps.get(settings.mode, [])
-    return ", ".join(eps) or "nowhere"
-
-
 def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
     """Serve until ``stop`` is set; returns the final stats. ``on_ready(server)`` runs once serving."""
-    from koopmanflow.client.session import open_session
+    from koopmanflow.client.session import listening_on, open_session
     from koopmanflow.client.telemetry import parse_rerun_mode
 
     from .local_policy import LocalPolicy
