@@ -50,7 +50,7 @@ def bench_config(name: str, reps: int) -> dict:
     params = {}
     for key, (cfg, nfe) in variants.items():
         p = get_preset(cfg)
-        m = KoopmanFlowNet(p.model, SPEC, ACTION_DIM).eval()
+        m = KoopmanFlowNet(p.model, SPEC, ACTION_DIM).fold_for_inference()  # as the runtime serves it
         params[key] = m.num_params()
         T, S = p.model.horizon, p.model.n_obs_steps
         obs = {"agent_pos": torch.randn(1, S, 32), "point_cloud": torch.randn(1, S, 512, 3)}

@@ -12,7 +12,10 @@ from koopmanflow.protocol import PolicyMetadata, ProtocolError
 
 @dataclass
 class Chunk:
-    """An action chunk asked for at env step ``step``: ``actions[i]`` is meant for step ``step + i``."""
+    """An action chunk asked for at env step ``step``: ``actions[i]`` is meant for step ``step + i``.
+
+    The wire's ActReply (protocol/messages.py) plus what the client measured (``step``, ``rtt_ms``,
+    ``attempts``, ``failovers``); :meth:`from_reply` is the one place one becomes the other."""
 
     actions: np.ndarray  # (T, A) float32, env units
     energy_inv: np.ndarray  # (T,)
@@ -26,6 +29,13 @@ class Chunk:
     batch: int = 1
     attempts: int = 1  # 1 + retries it took
     failovers: int = 0  # times it moved to another replica
+
+    @classmethod
+    def from_reply(cls, rep, *, step: int, rtt_ms: float, attempts: int = 1, failovers: int = 0) -> "Chunk":
+        """A Chunk from a protocol ActReply and the client's own measurements."""
+        return cls(actions=rep.actions, energy_inv=rep.energy_inv, energy_var=rep.energy_var, step=step,
+                   rtt_ms=rtt_ms, queue_ms=rep.queue_ms, infer_ms=rep.infer_ms, total_ms=rep.total_ms,
+                   replica=rep.replica, batch=rep.batch, attempts=attempts, failovers=failovers)
 
 
 class PolicyError(Exception):
@@ -49,10 +59,14 @@ class HandshakeError(Exception):
 
 
 class ChunkSource(Protocol):
-    """Anything that turns stacked observations into a chunk: a PolicyClient, an in-process policy."""
+    """The client side's one interface: stacked observations in, a Chunk out. PolicyClient (served),
+    InProcessSource (a protocol ``Policy`` in this process) and wrappers (gym_wrapper's timeline) take
+    the same arguments; one that has no use for an argument ignores it (an in-process policy keeps no
+    Rerun recording). The server side's interface is protocol.Policy (batched ``infer``)."""
 
     @property
     def metadata(self) -> PolicyMetadata: ...
 
     def act(self, obs: Mapping[str, np.ndarray], *, episode: int | str | None = None, step: int = 0,
-            nfe: int | None = None, seed: int | None = None, recording: str | None = None) -> Chunk: ...
+            nfe: int | None = None, seed: int | None = None, recording: str | None = None,
+            rec_step: int | None = None) -> Chunk: ...

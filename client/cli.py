@@ -45,6 +45,7 @@ class ClientArgs:
     connect_timeout: float = 10.0
     zenoh_config: str | None = None
     low_latency: bool = False
+    shared_memory: bool = False
     busy_poll: bool = False  # poll for replies instead of sleeping (PolicyClient busy_poll): lower latency, one busy core
     stop_on_success: bool = False
     progress: bool = True
@@ -94,7 +95,8 @@ def run_client(args: ClientArgs) -> dict:
     from .telemetry import parse_rerun_mode
 
     settings = TransportSettings(mode=args.mode, connect=list(args.connect), listen=[],
-                                 config_file=args.zenoh_config, low_latency=args.low_latency)
+                                 config_file=args.zenoh_config, low_latency=args.low_latency,
+                                 shared_memory=args.shared_memory)
     rerun = parse_rerun_mode(args.rerun)
     env = make_env(args.env, args.instances, render=bool(args.video), image=args.image)
     telemetry = None
@@ -158,6 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect-timeout", type=float, default=10.0)
     ap.add_argument("--zenoh-config", default=None, metavar="FILE")
     ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
+    ap.add_argument("--shared-memory", action="store_true", help="Zenoh shared memory with a same-host server (off by default)")
     ap.add_argument("--busy-poll", action="store_true",
                     help="poll for each reply instead of sleeping until it arrives: lower latency, at the cost of a "
                          "CPU core kept busy while a chunk is in flight")
@@ -181,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
                           key=a.key, prefix=a.prefix, seed=a.seed, nfe=a.nfe, instances=a.instances, json=a.json,
                           video=a.video, timeout=a.timeout, retries=a.retries, prefetch=a.prefetch,
                           max_steps=a.max_steps, connect_timeout=a.connect_timeout, zenoh_config=a.zenoh_config,
-                          low_latency=a.low_latency, busy_poll=a.busy_poll, stop_on_success=a.stop_on_success, progress=not a.no_progress,
+                          low_latency=a.low_latency, shared_memory=a.shared_memory, busy_poll=a.busy_poll, stop_on_success=a.stop_on_success, progress=not a.no_progress,
                           rerun=a.rerun, rerun_web_port=a.rerun_web_port, image=a.image)
         run_client(args)
     except (ValueError, HandshakeError, SpecMismatch, PolicyError, PolicyTimeout, RuntimeError) as e:

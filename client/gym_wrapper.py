@@ -18,7 +18,6 @@ request carries that recording id and timeline step so the server logs its chunk
 
 from __future__ import annotations
 
-import inspect
 import uuid
 
 import gymnasium
@@ -30,7 +29,8 @@ from .obs_stack import ObsStack, check_env_spec
 
 
 class _TimelineSource:
-    """Adds ``rec_step`` (the recording timeline step: the episode's offset + step) to each request."""
+    """A ChunkSource wrapper that sets ``rec_step`` (the recording timeline step: the episode's offset +
+    its step) on each request, so the server logs a chunk at the client's place on the timeline."""
 
     def __init__(self, source: ChunkSource, offsets: dict):
         self.source, self.offsets = source, offsets
@@ -41,13 +41,6 @@ class _TimelineSource:
 
     def act(self, obs, *, episode=None, step: int = 0, **kw):
         return self.source.act(obs, episode=episode, step=step, rec_step=self.offsets.get(episode, 0) + step, **kw)
-
-
-def _takes_rec_step(source) -> bool:
-    try:
-        return "rec_step" in inspect.signature(source.act).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 class PolicyEnv(gymnasium.Wrapper):
@@ -65,7 +58,7 @@ class PolicyEnv(gymnasium.Wrapper):
         self._offset = 0
         if telemetry is not None:
             recording = recording or telemetry.recording_id
-        asked = _TimelineSource(source, self._offsets) if recording and _takes_rec_step(source) else source
+        asked = _TimelineSource(source, self._offsets) if recording else source
         self.executor = ChunkExecutor(asked, low, high, prefetch=prefetch, timeout=timeout, nfe=nfe,
                                       recording=recording, safe_action=safe_action)
         self.stack = ObsStack(meta)

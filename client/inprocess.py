@@ -27,7 +27,8 @@ class InProcessSource:
         return self._meta
 
     def act(self, obs: Mapping[str, np.ndarray], *, episode=None, step: int = 0, nfe: int | None = None,
-            seed: int | None = None, recording: str | None = None) -> Chunk:
+            seed: int | None = None, recording: str | None = None, rec_step: int | None = None) -> Chunk:
+        """ChunkSource.act; ``episode``, ``recording`` and ``rec_step`` are for a server's logs and unused here."""
         # the same checks the server makes, so a bad observation fails here as it would over the wire
         try:
             checked = validate_obs(ActRequest(id=0, obs=dict(obs)), self._meta)

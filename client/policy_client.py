@@ -25,7 +25,7 @@ from typing import Mapping
 import numpy as np
 import zenoh
 
-from koopmanflow.protocol import (OVERLOADED, ActReply, ActRequest, ErrorReply, Meta, PolicyKeys, PolicyMetadata,
+from koopmanflow.protocol import (OVERLOADED, TOO_LARGE, ActReply, ActRequest, ErrorReply, Meta, PolicyKeys, PolicyMetadata,
                                   ProtocolError, TransportSettings, decode_meta, decode_reply, decode_stats, encode,
                                   parse_policy_key)
 
@@ -227,6 +227,10 @@ class PolicyClient:
             self.counters["requests"] += 1
         payload = encode(ActRequest(id=rid, obs=dict(obs), episode=episode, step=step, nfe=nfe, seed=seed,
                                     recording=recording, rec_step=rec_step))
+        if len(payload) > self.meta.max_message_bytes:  # the server's Zenoh would drop it unanswered
+            raise PolicyError(TOO_LARGE, f"the request is {len(payload)} bytes, {self.keys.base} takes at most "
+                                         f"{self.meta.max_message_bytes}; send the observation its obs_spec describes "
+                                         f"({ {k: v.shape for k, v in self.meta.policy.obs_spec.items()} } per step)")
         avoid: set[str] = set()
         failovers = 0
         last = "no live replica"
@@ -301,9 +305,7 @@ class PolicyClient:
         if rep.actions.shape != (p.horizon, p.action_dim):
             raise PolicyError("internal", f"chunk of shape {rep.actions.shape}, the meta promised "
                                           f"({p.horizon}, {p.action_dim})", rep.replica)
-        return Chunk(actions=rep.actions, energy_inv=rep.energy_inv, energy_var=rep.energy_var, step=step,
-                     rtt_ms=rtt, queue_ms=rep.queue_ms, infer_ms=rep.infer_ms, total_ms=rep.total_ms,
-                     replica=rep.replica, batch=rep.batch, attempts=attempts, failovers=failovers)
+        return Chunk.from_reply(rep, step=step, rtt_ms=rtt, attempts=attempts, failovers=failovers)
 
     # ------------------------------------------------------------------ misc
     def stats(self, replica: str | None = None) -> dict:

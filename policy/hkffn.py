@@ -80,7 +80,6 @@ class FourierFilter(nn.Module):
         self.register_buffer("count", torch.zeros((), dtype=torch.long))
         self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T))
         self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
-        self._P: dict = {}
 
     def freeze(self) -> None:
         self.frozen.fill_(True)
@@ -96,33 +95,11 @@ class FourierFilter(nn.Module):
 
     def projector(self, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
         """P (T x T) with X_inv = P h along tau: P = IRFFT(mask * RFFT(I)). The filter is linear, so one
-        small matmul replaces rfft -> mask -> irfft on the hot path. Cached under the mask's version
-        counter and storage pointer, so any change of the mask (training, load_state_dict, an EMA copy,
-        a move to another device) rebuilds it; comparing the mask's values instead costs a host sync
-        per call (~25 us at batch 1)."""
-        device = device or self.mask.device
-        m = self.mask  # a model built under inference_mode has no version counters: compare values
-        key = tuple(m.tolist()) if m.is_inference() else (m._version, m.data_ptr())
-        hit = self._P.get((dtype, device))
-        if hit is not None and hit[0] == key:
-            return hit[1]
-        with torch.inference_mode(False):  # normal tensors: the cache also serves training
-            eye = torch.eye(self.T, dtype=torch.float64)
-            spec = torch.fft.rfft(eye, dim=0) * self.mask.cpu().view(-1, 1)
-            P = torch.fft.irfft(spec, n=self.T, dim=0).to(dtype=dtype, device=device)
-            self._P[(dtype, device)] = (key, P)
-        return P
-
-    def stacked_projector(self, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
-        """[P; I - P] (2T x T): [X_inv; X_var] stacked along tau from one matmul (the folded inference path)."""
-        P = self.projector(dtype, device)
-        hit = self._P.get(("stacked", dtype, P.device))
-        if hit is not None and hit[0] is P:
-            return hit[1]
-        with torch.inference_mode(False):
-            S = torch.cat([P, torch.eye(self.T, dtype=P.dtype, device=P.device) - P])
-        self._P[("stacked", dtype, P.device)] = (P, S)
-        return S
+        small matmul replaces rfft -> mask -> irfft; built from the current mask on every call (a few
+        T x T ops; the folded inference path keeps its own copy)."""
+        eye = torch.eye(self.T, dtype=torch.float64, device=self.mask.device)
+        spec = torch.fft.rfft(eye, dim=0) * self.mask.view(-1, 1)
+        return torch.fft.irfft(spec, n=self.T, dim=0).to(dtype=dtype, device=device or self.mask.device)
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.training and not bool(self.frozen):
@@ -214,11 +191,30 @@ class HybridKoopmanFFN(nn.Module):
             for p in (self.Proj_inv, self.Proj_var):
                 nn.init.zeros_(p.weight)
                 nn.init.zeros_(p.bias)
-        self._folded = FoldedHKFFN()
+        self.folded: FoldedHKFFN | None = None
+
+    def fold_for_inference(self) -> "HybridKoopmanFFN":
+        """Fold the linear maps together (policy/hkffn_fused.py) from the weights as they are now; the
+        forward pass then uses the fold until ``train()``, ``load_state_dict`` or ``unfold()``."""
+        self.eval()
+        self.folded = FoldedHKFFN(self)
+        return self
+
+    def unfold(self) -> None:
+        self.folded = None
+
+    def train(self, mode: bool = True) -> "HybridKoopmanFFN":
+        if mode:
+            self.folded = None
+        return super().train(mode)
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self.folded = None  # new weights: a fold taken before would be stale
+        super()._load_from_state_dict(*args, **kwargs)
 
     def forward(self, h_in: torch.Tensor, want_recon: bool = False):
-        if not (self.training or want_recon or torch.is_grad_enabled()):  # inference: folded weights
-            v_inv, v_var = self._folded(self, h_in)
+        if self.folded is not None and not want_recon:  # inference: the folded weights
+            v_inv, v_var = self.folded(h_in)
             return v_inv, v_var, {}
         x_inv, x_var = self.filter(h_in)
         h_inv, z = self.inv(x_inv)

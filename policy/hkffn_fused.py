@@ -15,9 +15,10 @@ its bias carries the second layer's (b_2 K, b_4 P + b_P). When both branches hav
 (koopman_dim == dynamic_dim, as in every preset) their weights are stacked and the two branches run
 as one batched matmul per layer: X_inv and X_var go through the encoders together, and [z K_inv, K_loc Z]
 through the decoders together, halving the ops.
-The folded weights are cached and rebuilt whenever any parameter changes (version counters, storage
-pointers), so a training step, ``load_state_dict``, an EMA update or a move to another device never
-leave them stale.
+The fold is explicit: ``HybridKoopmanFFN.fold_for_inference()`` (called through
+``KoopmanFlowNet.fold_for_inference()`` by the runtime, once, after the weights are loaded) builds a
+:class:`FoldedHKFFN` from the weights as they are then. It is a snapshot: ``train()``,
+``load_state_dict`` and ``unfold()`` drop it, and nothing else changes the weights of a served model.
 """
 
 from __future__ import annotations
@@ -83,49 +84,29 @@ class _Stacked:
 
 
 class FoldedHKFFN:
-    """Cache of folded weights for one HybridKoopmanFFN (see the module docstring)."""
+    """The folded weights of one HybridKoopmanFFN, taken once (see the module docstring)."""
 
-    def __init__(self):
-        self._key: tuple | None = None
-        self._params: list | None = None
-        self._inv: _Folded | None = None
-        self._var: _Folded | None = None
-        self._stacked: _Stacked | None = None
+    def __init__(self, hk):
+        with torch.no_grad():
+            self.inv = _Folded(hk.inv.E_inv, hk.inv.D_inv, hk.Proj_inv, hk.inv.K_inv)
+            self.var = _Folded(hk.var.E_var, hk.var.D_var, hk.Proj_var, None)
+            same = all(getattr(self.inv, n).shape == getattr(self.var, n).shape
+                       for n in ("enc_in", "enc_W2", "dec_in", "dec_W2"))
+            self.stacked = _Stacked(self.inv, self.var) if same else None
+            P = hk.filter.projector()
+            self.P = P.detach().clone()  # X_inv = P h along tau (Eq. 1)
+            self.PS = torch.cat([P, torch.eye(P.shape[0], dtype=P.dtype, device=P.device) - P]).detach()  # [P; I - P]
+        self.tau_w, self.lam, self.solver, self.step = hk.var.tau_w, hk.var.lam, hk.var.solver, hk.var.step
 
-    def _version(self, hk) -> tuple | None:
-        # hk.parameters() walks the module tree (~50 us at batch 1, a quarter of the folded HKFFN):
-        # the parameter objects are listed once, their version counters read on every call. In-place
-        # changes (optimiser steps, EMA updates, load_state_dict) bump the counters, a move to another
-        # device or dtype (``.data`` replaced) changes the storage pointer; replacing a submodule of a
-        # live HKFFN is not something the model does. A model built under inference_mode has no
-        # version counters: None, and the weights are folded afresh on every call.
-        if self._params is None:
-            self._params = list(hk.parameters())
-        if any(p.is_inference() for p in self._params):
-            return None
-        return tuple((p._version, p.data_ptr()) for p in self._params)
-
-    def _get(self, hk) -> tuple[_Folded, _Folded, _Stacked | None]:
-        key = self._version(hk)
-        if key is None or key != self._key:
-            with torch.no_grad():
-                self._inv = _Folded(hk.inv.E_inv, hk.inv.D_inv, hk.Proj_inv, hk.inv.K_inv)
-                self._var = _Folded(hk.var.E_var, hk.var.D_var, hk.Proj_var, None)
-                same = all(getattr(self._inv, n).shape == getattr(self._var, n).shape
-                           for n in ("enc_in", "enc_W2", "dec_in", "dec_W2"))
-                self._stacked = _Stacked(self._inv, self._var) if same else None
-            self._key = key
-        return self._inv, self._var, self._stacked
-
-    def __call__(self, hk, h_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        inv, var, st = self._get(hk)
-        dmd = lambda Z: localized_dmd(Z, hk.var.tau_w, hk.var.lam, hk.var.solver, hk.var.step)  # noqa: E731
+    def __call__(self, h_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        inv, var, st = self.inv, self.var, self.stacked
+        dmd = lambda Z: localized_dmd(Z, self.tau_w, self.lam, self.solver, self.step)  # noqa: E731
         if st is None:  # branches of different widths: one after the other
-            x_inv, x_var = hk.filter(h_in)
-            return inv.decode(inv.encode(x_inv)), var.decode(dmd(var.encode(x_var)))
+            x_inv = self.P.to(h_in.dtype) @ h_in
+            return inv.decode(inv.encode(x_inv)), var.decode(dmd(var.encode(h_in - x_inv)))
         B, T, D = h_in.shape
         # [X_inv; X_var] = [P; I - P] h_in in one matmul along tau (Eq. 1), then (2, B*T, D) for the stacked maps
-        xs = (hk.filter.stacked_projector(h_in.dtype, h_in.device) @ h_in).view(B, 2, T, D)
+        xs = (self.PS.to(h_in.dtype) @ h_in).view(B, 2, T, D)
         z = st._layer(xs.transpose(0, 1).reshape(2, B * T, D), st.enc_in, st.enc_b, st.enc_W2, st.k)
         z_var = dmd(z[1].view(B, T, st.k)).view(1, B * T, st.k)
         v = st._layer(torch.cat([z[:1], z_var]), st.dec_in, st.dec_b, st.dec_W2, st.a)

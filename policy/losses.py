@@ -16,6 +16,10 @@ the same X_0 for X_t and X_t'; the EMA teacher gives
         lambda_temporal |v_inv - v_inv_ema(X_t', t')|                   (across flow time)
       + lambda_temporal |d_tau v_inv - d_tau v_inv_ema(X_t', t')|       (change rate along tau)
       + lambda_spatial  |v_inv - mean_batch(v_inv)|                     (batch mean held fixed: ours)
+The terms against the teacher at t' (L_inv_cross, L_temp_diff, L_change_rate) are averaged over the CT
+samples with t' < 1 (``train.cross_at_end = "skip"``, ours): at t' = 1 the flow's velocity is
+E[X_1 - X_0 | X_1] = X_1, which would pull the one-step jump (t = 0, dt = 1, where NFE 1 samples)
+toward X_1 instead of X_1 - X_0; ``"keep"`` averages over all of them.
 The model is conditioned on dt as its event variable: FM samples get dt = 0, CT samples their dt.
 The EMA teacher (in v_target, L_decoupled and L_reg) sees dt = 0 by default (``train.teacher_dt =
 "zero"``: the instantaneous flow field, as the paper writes v_ema(X_t', t') without dt); with
@@ -64,12 +68,22 @@ def ct_target(x_t: torch.Tensor, t: torch.Tensor, x_t2: torch.Tensor, t2: torch.
     return (x_t2 + s(1 - t2) * v_ema_t2 - x_t) / s(1 - t)
 
 
-def reg_loss(v_inv: torch.Tensor, v_inv_next: torch.Tensor, lambda_temporal: float, lambda_spatial: float) -> dict[str, torch.Tensor]:
-    """Appendix B: the three L1 terms on v_inv (B, T, A) against the teacher's v_inv at t + dt."""
+def masked_mean(x: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    """Mean over the elements of the samples where keep (B,) is true (all when keep is None; 0 when none)."""
+    if keep is None:
+        return x.mean()
+    per = x.flatten(1).mean(dim=1)
+    return (per * keep).sum() / keep.sum().clamp(min=1)
+
+
+def reg_loss(v_inv: torch.Tensor, v_inv_next: torch.Tensor, lambda_temporal: float, lambda_spatial: float,
+             keep: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Appendix B: the three L1 terms on v_inv (B, T, A) against the teacher's v_inv at t + dt.
+    keep (B,): the samples the two temporal terms are averaged over (see ``cross_at_end``)."""
     mu = v_inv.mean(dim=0, keepdim=True).detach()
     return {
-        "temp_diff": lambda_temporal * F.l1_loss(v_inv, v_inv_next),
-        "change_rate": lambda_temporal * F.l1_loss(v_inv.diff(dim=1), v_inv_next.diff(dim=1)),
+        "temp_diff": lambda_temporal * masked_mean((v_inv - v_inv_next).abs(), keep),
+        "change_rate": lambda_temporal * masked_mean((v_inv.diff(dim=1) - v_inv_next.diff(dim=1)).abs(), keep),
         "spatial": lambda_spatial * F.l1_loss(v_inv, mu.expand_as(v_inv)),
     }
 
@@ -129,12 +143,15 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
         parts["ct"] = F.mse_loss(out.v[:n_ct], target)
         if model.has_hkffn:
             v_inv, v_var = out.v_inv[:n_ct], out.v_var[:n_ct]
+            # the terms against the teacher's raw velocity at t': at t' = 1 it is E[X_1 - X_0 | X_1] = X_1,
+            # not X_1 - X_0 (X_1 holds no trace of X_0), so there they are left out (cross_at_end="skip")
+            keep = (t2_ct < 1.0).float() if cfg.cross_at_end == "skip" else None
             if cfg.use_decoupled:
                 parts["ct_inv"] = cfg.lambda_dec * F.mse_loss(v_inv, te1.v_inv)
-                parts["inv_cross"] = cfg.lambda_dec * F.mse_loss(v_inv, te2.v_inv)
+                parts["inv_cross"] = cfg.lambda_dec * masked_mean((v_inv - te2.v_inv) ** 2, keep)
                 parts["var_flow"] = cfg.lambda_dec * F.mse_loss(v_var, te1.v_var)
             if cfg.use_reg:
-                parts.update(reg_loss(v_inv, te2.v_inv, cfg.lambda_temporal, cfg.lambda_spatial))
+                parts.update(reg_loss(v_inv, te2.v_inv, cfg.lambda_temporal, cfg.lambda_spatial, keep))
     if want_recon and out.recon is not None:
         parts["recon"] = cfg.lambda_recon * out.recon
     total = sum(parts.values())

@@ -107,5 +107,15 @@ class KoopmanFlowNet(nn.Module):
                 mod.value_last = on
         return self
 
+    def fold_for_inference(self) -> "KoopmanFlowNet":
+        """Eval mode, and every HKFFN folded (policy/hkffn_fused.py) from the weights as they are now:
+        the serving path, the same function up to float rounding. Call it once, after the weights are
+        final (PolicyRuntime does); ``train()`` or ``load_state_dict`` drops the fold."""
+        self.eval()
+        for mod in self.modules():
+            if isinstance(mod, HybridKoopmanFFN):
+                mod.fold_for_inference()
+        return self
+
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

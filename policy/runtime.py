@@ -26,7 +26,7 @@ __all__ = ["PolicyRuntime", "make_random_checkpoint", "random_checkpoint_for_env
 
 class PolicyRuntime:
     def __init__(self, model: KoopmanFlowNet, config: dict[str, Any], device: str = "cpu"):
-        self.model, self.config, self.device = model, config, device
+        self.model, self.config, self.device = model.fold_for_inference(), config, device
         self.normalizer = Normalizer.from_dict(config["normalizer"])
         self.name: str = config["name"]
         self.obs_spec: dict[str, dict] = config["obs_spec"]

@@ -104,6 +104,19 @@ class PolicyMetadata:
         )
 
 
+REQUEST_SLACK_BYTES = 64 * 1024
+"""what an act request may carry beyond its observation arrays: header, id, recording name, strings."""
+
+
+def request_limit(meta: PolicyMetadata) -> int:
+    """The default ``max_message_bytes`` of a server of this policy: twice the bytes of the observation
+    arrays of one request (n_obs_steps steps of every obs_spec entry) plus 64 KiB for the rest. A dexart
+    request (512 x 3 point cloud + 30-d state, two steps) is 13 kB; its limit is 90,592 bytes."""
+    arrays = sum(meta.n_obs_steps * int(np.prod(s.shape, dtype=np.int64)) * np.dtype(s.dtype).itemsize
+                 for s in meta.obs_spec.values())
+    return int(2 * arrays + REQUEST_SLACK_BYTES)
+
+
 @runtime_checkable
 class Policy(Protocol):
     """What the server serves.

@@ -24,6 +24,13 @@ class TransportSettings:
     config_file: a Zenoh JSON5 config loaded first; the fields above override it only where set.
     fallback_listen: where to listen when neither ``listen`` nor the config file names any endpoint
         (kf-serve and kf-router: loopback, so nothing listens beyond this machine unless asked).
+    shared_memory: Zenoh's shared-memory transport between processes of one host. Off unless asked
+        (this flag decides it, over the config file): with it on, every same-host session maps a 16 MiB
+        segment in its peers for as long as they run, and a session killed with -9 leaves its segment in
+        /dev/shm; a 13 kB dexart request gains nothing measurable from it (docs/protocol.md).
+    max_message_bytes: the largest message Zenoh reassembles on this session's links
+        (``transport/link/rx/max_message_size``; None: Zenoh's default, 1 GiB). A larger one is dropped by
+        Zenoh before it is held in memory, and its sender sees a timeout.
     """
 
     mode: str = "peer"
@@ -34,8 +41,12 @@ class TransportSettings:
     config_file: str | None = None
     reconnect_ms: int = 500
     fallback_listen: list[str] | None = None
+    shared_memory: bool = False
+    max_message_bytes: int | None = None
 
     def __post_init__(self):
+        if self.max_message_bytes is not None and self.max_message_bytes < 1024:
+            raise ValueError(f"max_message_bytes must be >= 1024, got {self.max_message_bytes}")
         if self.mode not in MODES:
             raise ValueError(f"mode {self.mode!r} must be one of {MODES}")
         for ep in [*(self.listen or []), *self.connect]:
@@ -45,7 +56,10 @@ class TransportSettings:
             raise ValueError("mode 'client' needs --connect ENDPOINT (a Zenoh router), e.g. tcp/127.0.0.1:7447")
 
     def json5_items(self) -> list[tuple[str, str]]:
-        items = [("mode", json.dumps(self.mode)), ("scouting/multicast/enabled", json.dumps(self.multicast))]
+        items = [("mode", json.dumps(self.mode)), ("scouting/multicast/enabled", json.dumps(self.multicast)),
+                 ("transport/shared_memory/enabled", json.dumps(self.shared_memory))]
+        if self.max_message_bytes is not None:
+            items.append(("transport/link/rx/max_message_size", json.dumps(int(self.max_message_bytes))))
         if self.listen is not None:
             items.append(("listen/endpoints", json.dumps(self.listen)))
         if self.connect:

@@ -22,9 +22,10 @@ import numpy as np
 import zenoh
 
 import koopmanflow
-from koopmanflow.protocol import (BAD_REQUEST, DEFAULT_LIMITS, INTERNAL, NON_FINITE_OUTPUT, OVERLOADED, ActReply,
+from koopmanflow.protocol import (BAD_REQUEST, INTERNAL, NON_FINITE_OUTPUT, OVERLOADED, TOO_LARGE, ActReply,
                                   ErrorReply, Limits, Meta, Policy, PolicyKeys, ProtocolError, decode_request, encode,
                                   encode_stats, new_replica_id)
+from koopmanflow.protocol.policy import request_limit
 
 from .stats import ServerStats
 from koopmanflow.protocol.validate import validate_obs
@@ -40,6 +41,10 @@ class ServerConfig:
     name: the policy's key chunk (default: the policy's metadata name).
     max_batch: most requests run in one forward pass (1 turns batching off).
     max_queue: queued requests beyond which new ones are refused with `overloaded`.
+    max_queue_bytes: queued request bytes beyond which new ones are refused with `overloaded`.
+    limits: the decoder's limits; ``limits.max_message_bytes`` None means the policy's own
+        (``request_limit``: twice its observation bytes plus 64 KiB). A larger request is answered
+        `too_large` from the callback, before it is queued.
     busy_poll: the worker polls its queue (yielding the CPU between polls) instead of sleeping on it,
         so a request does not wait for the worker to be woken; it keeps a core busy even when idle.
     """
@@ -49,7 +54,8 @@ class ServerConfig:
     replica: str | None = None
     max_batch: int = 16
     max_queue: int = 256
-    limits: Limits = DEFAULT_LIMITS
+    max_queue_bytes: int = 64 * 1024 * 1024
+    limits: Limits | None = None
     busy_poll: bool = False
 
     def __post_init__(self):
@@ -57,6 +63,8 @@ class ServerConfig:
             raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
         if self.max_queue < self.max_batch:
             raise ValueError(f"max_queue ({self.max_queue}) must be >= max_batch ({self.max_batch})")
+        if self.max_queue_bytes < 1:
+            raise ValueError(f"max_queue_bytes must be >= 1, got {self.max_queue_bytes}")
 
 
 class PolicyServer:
@@ -78,9 +86,10 @@ class PolicyServer:
         self.replica = self.config.replica or new_replica_id()
         self.keys = PolicyKeys(policy=self.config.name or self.meta_policy.name, prefix=self.config.prefix)
         self.stats = ServerStats()
+        self.limits = self.config.limits or Limits(max_message_bytes=request_limit(self.meta_policy))
         self.meta = Meta(
             policy=self.meta_policy, replica=self.replica, max_batch=self.config.max_batch,
-            server_version=koopmanflow.__version__, max_message_bytes=self.config.limits.max_message_bytes,
+            server_version=koopmanflow.__version__, max_message_bytes=self.limits.max_message_bytes,
         )
         self._meta_bytes = encode(self.meta)
         self._act_key = self.keys.act(self.replica)
@@ -91,6 +100,8 @@ class PolicyServer:
         self._token = None
         self._stopped = threading.Event()
         self._lock = threading.Lock()
+        self._queued_bytes = 0
+        self._bytes_lock = threading.Lock()
 
     @property
     def act_key(self) -> str:
@@ -130,6 +141,7 @@ class PolicyServer:
             except queue.Empty:
                 break
             if item is not _STOP:
+                self._dequeued(item)
                 self._refuse(item[0], OVERLOADED, "the replica is shutting down; retry on another replica")
         for ent in self._entities:
             try:
@@ -147,13 +159,32 @@ class PolicyServer:
     # ---------------------------------------------------------------- Zenoh callbacks (keep them short)
     def _on_act(self, q: zenoh.Query) -> None:
         self.stats.arrived()
+        t_arr = time.perf_counter()
+        payload = q.payload
+        raw = b"" if payload is None else payload.to_bytes()
+        n, limit = len(raw), self.limits.max_message_bytes
         if self._stopped.is_set():
             self._refuse(q, OVERLOADED, "the replica is shutting down; retry on another replica")
+        elif n > limit:
+            self._refuse(q, TOO_LARGE, f"the request is {n} bytes, this server takes at most {limit} (meta's "
+                                       "max_message_bytes); send the observation the policy's obs_spec describes")
         elif self._queue.qsize() >= self.config.max_queue:
             self._refuse(q, OVERLOADED, f"the queue is full ({self.config.max_queue} requests); retry later or "
                                         "on another replica, or start more replicas")
         else:
-            self._queue.put((q, time.perf_counter()))
+            with self._bytes_lock:
+                full = self._queued_bytes + n > self.config.max_queue_bytes
+                if not full:
+                    self._queued_bytes += n
+            if full:
+                self._refuse(q, OVERLOADED, f"the queue holds {self.config.max_queue_bytes} bytes of requests; "
+                                            "retry later or on another replica")
+            else:
+                self._queue.put((q, t_arr, raw))
+
+    def _dequeued(self, item) -> None:
+        with self._bytes_lock:
+            self._queued_bytes -= len(item[2])
 
     def _on_meta(self, q: zenoh.Query) -> None:
         with q:
@@ -162,7 +193,7 @@ class PolicyServer:
     def _on_stats(self, q: zenoh.Query) -> None:
         snap = self.stats.snapshot()
         snap.update(replica=self.replica, policy=self.keys.policy, queued=self._queue.qsize(),
-                    max_batch=self.config.max_batch)
+                    queued_bytes=self._queued_bytes, max_batch=self.config.max_batch)
         with q:
             q.reply(self.keys.stats(self.replica), encode_stats(snap))
 
@@ -197,23 +228,24 @@ class PolicyServer:
                     stop = True
                     break
                 batch.append(item)
+            for it in batch:
+                self._dequeued(it)
             try:
                 self._process(batch)
             except Exception:  # never let the worker die: answer everything in the batch
                 log.error("worker failed on a batch:\n%s", traceback.format_exc())
-                for q, _ in batch:
+                for q, *_ in batch:
                     self._refuse(q, INTERNAL, "the server failed on this batch; see the server log")
             if stop:
                 return
 
     def _process(self, batch: list) -> None:
         t_start = time.perf_counter()
-        limits, meta = self.config.limits, self.meta_policy
+        limits, meta = self.limits, self.meta_policy
         groups: dict[int, list] = defaultdict(list)
-        for q, t_arr in batch:
+        for q, t_arr, raw in batch:
             try:
-                payload = q.payload
-                req = decode_request(b"" if payload is None else payload.to_bytes(), limits)
+                req = decode_request(raw, limits)
                 obs = validate_obs(req, meta)
             except ProtocolError as e:
                 self._refuse(q, e.code, e.message, e.request_id)

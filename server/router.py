@@ -15,15 +15,18 @@ import threading
 from koopmanflow.protocol import TransportSettings
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # the most a router reassembles of one message (Zenoh's own: 1 GiB)
 
 
 def run_router(listen: list[str] | None, stop: threading.Event, config_file: str | None = None,
-               low_latency: bool = False, on_ready=None) -> None:
+               low_latency: bool = False, on_ready=None, shared_memory: bool = False,
+               max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> None:
     """Run a router until ``stop`` is set. No ``listen``: the config file's endpoints, else DEFAULT_LISTEN."""
     from koopmanflow.client.session import listening_on, open_session
 
     settings = TransportSettings(mode="router", listen=list(listen) if listen else None, config_file=config_file,
-                                 low_latency=low_latency, fallback_listen=[DEFAULT_LISTEN])
+                                 low_latency=low_latency, fallback_listen=[DEFAULT_LISTEN], shared_memory=shared_memory,
+                                 max_message_bytes=max_message_bytes)
     session = open_session(settings)
     try:
         print(f"kf-router: routing on {listening_on(settings)} (zid {session.zid()})", flush=True)
@@ -42,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"repeatable; default {DEFAULT_LISTEN}")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE")
     ap.add_argument("--low-latency", action="store_true")
+    ap.add_argument("--shared-memory", action="store_true", help="Zenoh shared memory with same-host sessions (off by default)")
+    ap.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES, metavar="N",
+                    help="largest message routed (default 64 MiB); larger ones are dropped")
     return ap
 
 
@@ -51,8 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        run_router(a.listen or [], stop, a.zenoh_config, a.low_latency)
-    except RuntimeError as e:
+        run_router(a.listen or [], stop, a.zenoh_config, a.low_latency, shared_memory=a.shared_memory,
+                   max_message_bytes=a.max_message_bytes)
+    except (RuntimeError, ValueError) as e:
         print(f"kf-router: error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -8,6 +8,7 @@ A thin layer over :func:`serve`, which tests call directly.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import sys
@@ -40,6 +41,9 @@ class ServeArgs:
     threads: int | None = None
     rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (client/telemetry.py)
     rerun_web_port: int = 9090
+    max_message_bytes: int | None = None  # None: from the policy's spec (protocol.policy.request_limit)
+    max_queue_bytes: int = 64 * 1024 * 1024
+    shared_memory: bool = False
 
     def transport(self) -> TransportSettings:
         """--listen if given; else, in peer mode, what the --zenoh-config file names, else DEFAULT_LISTEN
@@ -47,7 +51,7 @@ class ServeArgs:
         listen = list(self.listen)
         return TransportSettings(mode=self.mode, listen=listen if (listen or self.mode == "client") else None,
                                  connect=list(self.connect), config_file=self.zenoh_config,
-                                 low_latency=self.low_latency,
+                                 low_latency=self.low_latency, shared_memory=self.shared_memory,
                                  fallback_listen=[DEFAULT_LISTEN] if self.mode == "peer" else None)
 
 
@@ -55,6 +59,8 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
     """Serve until ``stop`` is set; returns the final stats. ``on_ready(server)`` runs once serving."""
     from koopmanflow.client.session import listening_on, open_session
     from koopmanflow.client.telemetry import parse_rerun_mode
+    from koopmanflow.protocol import Limits
+    from koopmanflow.protocol.policy import request_limit
 
     from .local_policy import LocalPolicy
     from .policy_server import PolicyServer, ServerConfig
@@ -63,6 +69,10 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
     rerun = parse_rerun_mode(args.rerun)
     policy = LocalPolicy.load(args.ckpt, device=args.device, nfe=args.nfe, name=args.name, threads=args.threads)
     policy.warmup()
+    limit = args.max_message_bytes or request_limit(policy.metadata)
+    # Zenoh reassembles at most twice the limit: a request a little too large still reaches the decoder
+    # and is answered too_large; a far larger one is dropped by Zenoh before it is held in memory
+    settings = dataclasses.replace(settings, max_message_bytes=max(2 * limit, 1024))
     telemetry = None
     if rerun.on:
         from .telemetry import ServerTelemetry
@@ -77,7 +87,9 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
     try:
         server = PolicyServer(policy, session, ServerConfig(prefix=args.prefix, name=args.name,
                                                             replica=args.replica, max_batch=args.max_batch,
-                                                            max_queue=args.max_queue, busy_poll=args.busy_poll),
+                                                            max_queue=args.max_queue, busy_poll=args.busy_poll,
+                                                            max_queue_bytes=args.max_queue_bytes,
+                                                            limits=Limits(max_message_bytes=limit)),
                               telemetry=telemetry)
         with server:
             md = policy.metadata
@@ -85,7 +97,8 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
             via = f" via {', '.join(settings.connect)}" if settings.connect else ""
             print(f"kf-serve: serving {md.name!r} ({md.num_params / 1e6:.2f}M params, T={md.horizon}, "
                   f"A={md.action_dim}, nfe {md.default_nfe}, {args.device}) on {server.act_key} | "
-                  f"{settings.mode} listening on {where}{via} | max-batch {args.max_batch} | "
+                  f"{settings.mode} listening on {where}{via} | max-batch {args.max_batch} | requests <= {limit} B | "
+                  f"{'shared memory | ' if args.shared_memory else ''}"
                   f"{'busy-poll worker | ' if args.busy_poll else ''}replica {server.replica}", flush=True)
             if on_ready is not None:
                 on_ready(server)
@@ -97,7 +110,8 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
             t = telemetry.close()
             files = f" into {', '.join(t['files'])}" if t["files"] else ""
             print(f"kf-serve: rerun: {t['logged']} chunks in {t['recordings']} recording(s){files}; "
-                  f"dropped {t['dropped']}", flush=True)
+                  f"dropped {t['dropped']}; {t['evicted_recordings']} least recently used recording(s) closed early",
+                  flush=True)
     print(f"kf-serve: stopped after {final['received']} requests ({final['ok']} answered, "
           f"{sum(final['errors'].values())} refused)", flush=True)
     return final
@@ -119,6 +133,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--nfe", type=int, default=None, help="default function evaluations per chunk")
     ap.add_argument("--max-batch", type=int, default=16, help="most queued requests run in one forward pass")
     ap.add_argument("--max-queue", type=int, default=256, help="queued requests beyond which it answers overloaded")
+    ap.add_argument("--max-message-bytes", type=int, default=None, metavar="N",
+                    help="largest act request taken (default: twice the policy's observation bytes + 64 KiB); "
+                         "Zenoh drops anything over twice this before holding it")
+    ap.add_argument("--max-queue-bytes", type=int, default=64 * 1024 * 1024, metavar="N",
+                    help="queued request bytes beyond which it answers overloaded (default 64 MiB)")
+    ap.add_argument("--shared-memory", action="store_true",
+                    help="Zenoh shared memory with same-host clients (off by default: each such session maps 16 MiB)")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config, loaded first")
     ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
     ap.add_argument("--busy-poll", action="store_true",
@@ -140,7 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ServeArgs(ckpt=a.ckpt, name=a.name, prefix=a.prefix, listen=a.listen or [], connect=a.connect or [],
                      mode=a.mode, device=a.device, nfe=a.nfe, max_batch=a.max_batch, max_queue=a.max_queue,
                      zenoh_config=a.zenoh_config, low_latency=a.low_latency, busy_poll=a.busy_poll, replica=a.replica,
-                     threads=a.threads, rerun=a.rerun, rerun_web_port=a.rerun_web_port)
+                     threads=a.threads, rerun=a.rerun, rerun_web_port=a.rerun_web_port,
+                     max_message_bytes=a.max_message_bytes, max_queue_bytes=a.max_queue_bytes,
+                     shared_memory=a.shared_memory)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -2,7 +2,9 @@
 
 One ``RecordingStream`` per recording id (the id each client sends with its requests, so several
 clients never mix; requests without one go to ``kf-serve-<replica>``), made lazily on the first
-chunk of that id and flushed and closed by :meth:`close`. On the ``step`` timeline, for a chunk
+chunk of that id and flushed and closed by :meth:`close`. At most ``max_recordings`` (64) are open: a
+new one beyond that closes the least recently logged one (counted in ``evicted_recordings``, printed
+by kf-serve at exit), so no client can use up the server's recordings. On the ``step`` timeline, for a chunk
 asked at (recording) step s:
 
 - ``energy/v_inv``, ``energy/v_var``: T samples each, action step tau at step s + tau;
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections import OrderedDict
 
 import numpy as np
 
@@ -56,9 +59,9 @@ class ServerTelemetry:
         self.max_recordings = int(max_recordings)
         self.blueprint = default_blueprint()
         self.worker = LogWorker("kf-rerun-server", maxsize, interval=interval, handler=self._log_batch)
-        self._streams: dict[str, object] = {}
+        self._streams: OrderedDict[str, object] = OrderedDict()  # least recently logged first
         self._mask = np.asarray(self.info["freq_mask"], np.float32)
-        self.refused_recordings = 0
+        self.evicted_recordings = 0
         self._closed = False
 
     @property
@@ -88,20 +91,23 @@ class ServerTelemetry:
                 except Exception as e:
                     log.warning("closing a Rerun recording failed: %s", e)
             self.output.close()
-        return {"mode": str(self.mode), "where": self.where, "recordings": len(self._streams),
+        return {"mode": str(self.mode), "where": self.where, "recordings": len(self._streams) + self.evicted_recordings,
                 "files": list(self.output.files), "logged": self.worker.done, "dropped": self.worker.dropped,
-                "errors": self.worker.errors, "refused_recordings": self.refused_recordings}
+                "errors": self.worker.errors, "evicted_recordings": self.evicted_recordings}
 
     # ------------------------------------------------------------------ on the logger thread
     def _stream(self, recording: str):
         rec = self._streams.get(recording)
-        if rec is None:
-            if len(self._streams) >= self.max_recordings:
-                self.refused_recordings += 1
-                if self.refused_recordings == 1:
-                    log.warning("more than %d Rerun recordings; chunks of new ones are not logged",
-                                self.max_recordings)
-                return None
+        if rec is not None:
+            self._streams.move_to_end(recording)
+        else:
+            while len(self._streams) >= self.max_recordings:  # close the least recently logged one
+                old, stream = self._streams.popitem(last=False)
+                RerunOutput.close_stream(stream)
+                self.evicted_recordings += 1
+                log.warning("more than %d Rerun recordings open: closed %s, the least recently logged (%d closed "
+                            "so far); if it logs again it opens a new recording", self.max_recordings, old,
+                            self.evicted_recordings)
             rr = self.output.rr
             rec = self.output.open(recording, self.blueprint)
             rec.log("policy", rr.TextDocument(json.dumps(self.info, indent=1)), static=True)

@@ -27,7 +27,7 @@ class StepSource:
     def metadata(self):
         return self._meta
 
-    def act(self, obs, *, episode=None, step=0, nfe=None, seed=None, recording=None):
+    def act(self, obs, *, episode=None, step=0, nfe=None, seed=None, recording=None, rec_step=None):
         self.asked.append(step)
         self.gate.wait()
         if self.delay:

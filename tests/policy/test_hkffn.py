@@ -102,44 +102,50 @@ def _perturbed_hkffn(seed: int = 0, dynamic_dim: int = 24) -> HybridKoopmanFFN:
 @pytest.mark.parametrize("dynamic_dim", [24, 16])  # 16 == koopman_dim: the two branches run stacked
 def test_folded_inference_path_equals_the_module_path(dynamic_dim):
     hk = _perturbed_hkffn(dynamic_dim=dynamic_dim)
-    assert (hk._folded._get(hk)[2] is not None) == (dynamic_dim == 16)
     h = torch.randn(3, 16, 32)
-    ref_inv, ref_var, _ = hk(h)  # grad enabled: the plain module path
-    for ctx in (torch.no_grad, torch.inference_mode):
+    ref_inv, ref_var, _ = hk(h)  # not folded: the module path
+    hk.fold_for_inference()
+    assert (hk.folded.stacked is not None) == (dynamic_dim == 16)
+    for ctx in (torch.enable_grad, torch.no_grad, torch.inference_mode):
         with ctx():
-            v_inv, v_var, _ = hk(h)  # folded weights
+            v_inv, v_var, _ = hk(h)  # folded weights, whatever the grad mode
         assert torch.allclose(v_inv, ref_inv, rtol=1e-4, atol=1e-5)
         assert torch.allclose(v_var, ref_var, rtol=1e-4, atol=1e-5)
 
 
-def test_folded_weights_follow_any_change_of_the_parameters():
-    hk = _perturbed_hkffn()
+def test_the_fold_is_a_snapshot_dropped_by_train_and_load_state_dict():
+    hk = _perturbed_hkffn().fold_for_inference()
     h = torch.randn(2, 16, 32)
     with torch.no_grad():
         before = hk(h)[0].clone()
-        hk.inv.K_inv.mul_(0.5)  # an optimiser step or EMA update changes a parameter in place
-        after = hk(h)[0]
-    assert not torch.allclose(before, after)
-    assert torch.allclose(after, hk(h)[0].detach(), rtol=1e-4, atol=1e-5)  # equals the module path again
+        hk.inv.K_inv.mul_(0.5)
+        assert torch.equal(hk(h)[0], before)  # folded once: later in-place changes are not seen
+        hk.unfold()
+        after = hk(h)[0].clone()
+        assert not torch.allclose(before, after)
+    hk.fold_for_inference().train()
+    assert hk.folded is None
     other = _perturbed_hkffn(1)
+    hk.eval().fold_for_inference()
     with torch.no_grad():
         hk.load_state_dict(other.state_dict())
-        assert torch.allclose(hk(h)[0], other(h)[0], rtol=1e-4, atol=1e-5)
+        assert hk.folded is None and torch.allclose(hk(h)[0], other(h)[0], rtol=1e-4, atol=1e-5)
 
 
-def test_a_model_built_under_inference_mode_still_serves():
-    # inference tensors carry no version counters: the caches fall back to comparing / refolding
+def test_a_model_built_under_inference_mode_folds_and_serves():
     ref = _perturbed_hkffn(dynamic_dim=16)
     h = torch.randn(2, 16, 32)
     with torch.inference_mode():
         hk = _perturbed_hkffn(dynamic_dim=16)
+        want = hk(h)[0].clone()
+        hk.fold_for_inference()
         a = hk(h)[0].clone()
-        hk.inv.K_inv.mul_(0.5)
-        hk.filter.mask.fill_(True)
-        b, b_var, _ = hk(h)
-        x_inv, x_var = hk.filter(h)  # the module path, step by step
-        want_inv, want_var = hk.Proj_inv(hk.inv(x_inv)[0]), hk.Proj_var(hk.var(x_var))
-    assert torch.allclose(a, ref(h)[0].detach(), rtol=1e-4, atol=1e-5)
-    assert not torch.allclose(a, b)
-    assert torch.equal(x_var, torch.zeros_like(x_var))  # all bins kept: the new mask was seen
-    assert torch.allclose(b, want_inv, rtol=1e-4, atol=1e-5) and torch.allclose(b_var, want_var, rtol=1e-4, atol=1e-5)
+    assert torch.allclose(a, want, rtol=1e-4, atol=1e-5) and torch.allclose(a, ref(h)[0].detach(), rtol=1e-4, atol=1e-5)
+
+
+def test_the_runtime_serves_the_folded_model(tmp_path):
+    from koopmanflow.policy.runtime import PolicyRuntime, make_random_checkpoint
+    ckpt = make_random_checkpoint(tmp_path / "ck", {"agent_pos": {"shape": [5], "dtype": "float32"}}, 3)
+    rt = PolicyRuntime.load(ckpt)
+    hks = [m for m in rt.model.modules() if isinstance(m, HybridKoopmanFFN)]
+    assert hks and all(m.folded is not None for m in hks) and not rt.model.training

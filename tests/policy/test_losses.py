@@ -93,14 +93,16 @@ def _manual(model, teacher, obs, x1, cfg, seed):
         te1 = teacher(obs_slice(obs, 0, n), xt, t_ct, dt_te)
     target = (xt2 + (1 - t2)[:, None, None] * te2.v - xt) / (1 - t_ct)[:, None, None]
     mu = st.v_inv.mean(0, keepdim=True)
+    k = (t2 < 1) if cfg.cross_at_end == "skip" else torch.ones(n, dtype=torch.bool)  # samples of the t' terms
+    assert 0 < int(k.sum()) < n or cfg.cross_at_end == "keep"  # the draw has samples on both sides
     return {
         "fm": sq(fm.v, (x1 - x0)[n:]).item(),
         "ct": sq(st.v, target).item(),
         "ct_inv": cfg.lambda_dec * sq(st.v_inv, te1.v_inv).item(),
-        "inv_cross": cfg.lambda_dec * sq(st.v_inv, te2.v_inv).item(),
+        "inv_cross": cfg.lambda_dec * sq(st.v_inv[k], te2.v_inv[k]).item(),
         "var_flow": cfg.lambda_dec * sq(st.v_var, te1.v_var).item(),
-        "temp_diff": cfg.lambda_temporal * ab(st.v_inv, te2.v_inv).item(),
-        "change_rate": cfg.lambda_temporal * ab(st.v_inv.diff(dim=1), te2.v_inv.diff(dim=1)).item(),
+        "temp_diff": cfg.lambda_temporal * ab(st.v_inv[k], te2.v_inv[k]).item(),
+        "change_rate": cfg.lambda_temporal * ab(st.v_inv[k].diff(dim=1), te2.v_inv[k].diff(dim=1)).item(),
         "spatial": cfg.lambda_spatial * ab(st.v_inv, mu.expand_as(st.v_inv)).item(),
     }
 
@@ -125,8 +127,8 @@ def test_each_loss_term_matches_the_formulas():
     obs = {"agent_pos": torch.randn(B, 2, 5)}
     x1 = torch.randn(B, 4, 3)
     seen = {}
-    for teacher_dt in ("zero", "same"):
-        cfg = dataclasses.replace(p.train, teacher_dt=teacher_dt)
+    for teacher_dt, at_end in (("zero", "skip"), ("same", "skip"), ("zero", "keep")):
+        cfg = dataclasses.replace(p.train, teacher_dt=teacher_dt, cross_at_end=at_end)
         total, parts = fused_loss(model, teacher, obs, x1, cfg, torch.Generator().manual_seed(7))
         want = _manual(model, teacher, obs, x1, cfg, 7)
         assert set(parts) == set(want)
@@ -135,8 +137,9 @@ def test_each_loss_term_matches_the_formulas():
             assert math.isfinite(parts[k])
         assert total.item() == pytest.approx(sum(want.values()), rel=1e-4)
         assert parts["var_flow"] > 0 and parts["ct_inv"] > 0
-        seen[teacher_dt] = parts["ct"]
-    assert seen["zero"] != pytest.approx(seen["same"], rel=1e-4)  # the teacher's dt really changes the target
+        seen[teacher_dt, at_end] = parts
+    assert seen["zero", "skip"]["ct"] != pytest.approx(seen["same", "skip"]["ct"], rel=1e-4)  # the teacher's dt really changes the target
+    assert seen["zero", "skip"]["inv_cross"] != pytest.approx(seen["zero", "keep"]["inv_cross"], rel=1e-4)  # t' = 1 left out
 
 
 def test_switches_drop_terms():

@@ -109,3 +109,109 @@ def test_zenoh_config_without_listen_keeps_to_loopback(tmp_path):
     r = TransportSettings(mode="router", listen=None, config_file=str(bare), fallback_listen=[DEFAULT_LISTEN])
     assert _listen(r) == [DEFAULT_LISTEN]
     assert zenoh.Config().get_json("listen/endpoints") != f'["{DEFAULT_LISTEN}"]'  # the default is wider
+
+
+# ---------------------------------------------------------------- memory: message size, queue bytes, shared memory
+from koopmanflow.protocol import TOO_LARGE  # noqa: E402
+from koopmanflow.protocol.policy import request_limit  # noqa: E402
+
+
+def test_the_default_limit_comes_from_the_policy_spec(serve_dummy, client_session):
+    policy = DummyPolicy()
+    server, ep = serve_dummy(policy)
+    limit = request_limit(policy.metadata)
+    assert server.meta.max_message_bytes == limit == 2 * (5 + 16 * 3) * 4 + 64 * 1024
+    s = client_session(ep)
+    key = server.keys.act(server.replica)
+    rep = query(s, key, act_msg(pad=b"x" * (limit + 10)))  # refused from the callback, never queued
+    assert isinstance(rep, ErrorReply) and rep.code == TOO_LARGE and str(limit) in rep.message
+    assert isinstance(query(s, key, act_msg()), ActReply)
+    errors = server.stats.snapshot()["errors"]
+    assert errors[TOO_LARGE] == 1 and sum(errors.values()) == 1
+
+
+def test_policy_client_refuses_an_oversized_request_itself(serve_dummy):
+    from koopmanflow.client import PolicyClient
+    from koopmanflow.client.chunk import PolicyError
+    from koopmanflow.protocol import TransportSettings
+    server, ep = serve_dummy(DummyPolicy())
+    with PolicyClient.connect("kf/dummy", settings=TransportSettings(connect=[ep], listen=[]), timeout=5.0) as c:
+        big = {"agent_pos": np.zeros((1, 5), np.float32), "point_cloud": np.zeros((1, 20000, 3), np.float32)}
+        with pytest.raises(PolicyError) as e:
+            c.act(big)
+        assert e.value.code == TOO_LARGE and "obs_spec" in str(e.value)
+    assert server.stats.snapshot()["received"] == 0  # nothing was sent
+
+
+def test_the_queue_is_bounded_in_bytes(serve_dummy, client_session):
+    one = len(act_msg())
+    server, ep = serve_dummy(DummyPolicy(delay_s=0.3), max_batch=1, max_queue=64, max_queue_bytes=3 * one)
+    key = server.keys.act(server.replica)
+    sessions = [client_session(ep) for _ in range(8)]
+    out = []
+    ts = [threading.Thread(target=lambda s=s: out.append(query(s, key, act_msg(), timeout=10.0))) for s in sessions]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    refused = [r for r in out if isinstance(r, ErrorReply)]
+    assert refused and all(r.code == "overloaded" and "bytes" in r.message for r in refused)
+    assert 3 <= sum(isinstance(r, ActReply) for r in out) <= 5  # at most 3 queued + 1 in the worker (+1 racing)
+    assert server.stats.snapshot()["received"] == 8 and server._queued_bytes == 0
+
+
+def test_zenoh_drops_what_is_far_over_the_limit_before_holding_it():
+    """kf-serve sets Zenoh's own reassembly limit to twice its request limit: a message far larger never
+    reaches the server (the sender's query times out), one a little larger is answered too_large."""
+    from loopback import free_port
+
+    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol import TransportSettings
+    from koopmanflow.server.serve import serve
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    ready, stop, box = threading.Event(), threading.Event(), {}
+    args = ServeArgs(ckpt="checkpoints/dexart-bucket-small", listen=[ep], threads=1)
+    th = threading.Thread(target=lambda: box.update(final=serve(args, stop, on_ready=lambda s: (box.update(srv=s),
+                                                                                                   ready.set()))))
+    th.start()
+    try:
+        assert ready.wait(60)
+        srv = box["srv"]
+        limit = srv.meta.max_message_bytes
+        assert limit == request_limit(srv.meta_policy) < 100_000
+        s = open_session(TransportSettings(connect=[ep], listen=[]))
+        try:
+            key = srv.act_key
+            near = list(s.get(key, payload=b"\x00" * int(1.5 * limit), timeout=5.0))
+            assert decode_reply(near[0].err.payload.to_bytes()).code == TOO_LARGE
+            far = list(s.get(key, payload=b"\x00" * (4 * limit), timeout=1.5))
+            assert len(far) == 1 and far[0].err is not None and far[0].err.payload.to_string() == "Timeout"
+            assert srv.stats.snapshot()["received"] == 1  # the far one never arrived
+        finally:
+            s.close()
+    finally:
+        stop.set()
+        th.join(30)
+    assert box["final"]["received"] == 1
+
+
+def _zenoh_shm_files() -> set[str]:
+    import os
+    return {f for f in os.listdir("/dev/shm") if "zenoh" in f} if os.path.isdir("/dev/shm") else set()
+
+
+def test_no_shared_memory_segment_per_session(serve_dummy, client_session):
+    """With the project's settings no same-host session maps Zenoh's 16 MiB shared-memory pool."""
+    import os
+    if not os.path.isdir("/dev/shm"):
+        pytest.skip("no /dev/shm on this system")
+    before = _zenoh_shm_files()
+    server, ep = serve_dummy(DummyPolicy())
+    key = server.keys.act(server.replica)
+    for _ in range(4):
+        s = client_session(ep)
+        big = {"agent_pos": np.zeros((1, 5), np.float32), "point_cloud": np.ones((1, 16, 3), np.float32)}
+        assert isinstance(query(s, key, act_msg(obs=big, pad=b"y" * 20_000)), ActReply)
+    assert _zenoh_shm_files() - before == set()
+    from koopmanflow.protocol import TransportSettings
+    items = dict(TransportSettings(listen=[ep]).json5_items())
+    assert items["transport/shared_memory/enabled"] == "false"
+    assert dict(TransportSettings(listen=[ep], shared_memory=True).json5_items())["transport/shared_memory/enabled"] == "true"

@@ -132,3 +132,27 @@ def test_an_absent_viewer_blocks_neither_replies_nor_shutdown(serve_dummy):
     t0 = time.monotonic()
     summary = tel.close()  # gives up on the viewer after its flush timeout
     assert time.monotonic() - t0 < 20 and summary["logged"] == 10
+
+
+def test_recordings_beyond_the_limit_close_the_least_recently_used(serve_dummy, tmp_path):
+    """No client can use up the recordings: a new one beyond max_recordings closes the least recently
+    logged one, and every chunk is still logged (into a new file when an old id comes back)."""
+    policy = EnergyPolicy()
+    tel = ServerTelemetry(f"save:{tmp_path}/srv.rrd", policy.metadata, max_recordings=2, interval=0.01)
+    server, ep = serve_dummy(policy)
+    server.telemetry = tel
+    order = ["a", "b", "a", "c", "a", "b"]  # c evicts b (a was used after b); b back evicts c
+    with connect(ep) as c:
+        for i, rid in enumerate(order):
+            c.act(dummy_obs(float(i)), step=i, recording=rid)
+            deadline = time.monotonic() + 5
+            while tel.worker.done < i + 1 and time.monotonic() < deadline:  # one burst per chunk: order kept
+                time.sleep(0.01)
+    server.stop()
+    summary = tel.close()
+    assert summary["logged"] == len(order) and summary["dropped"] == 0
+    assert summary["evicted_recordings"] == 2 and summary["recordings"] == 4
+    files = sorted(p.name for p in tmp_path.glob("srv.*.rrd"))
+    assert files == ["srv.a.rrd", "srv.b-2.rrd", "srv.b.rrd", "srv.c.rrd"]
+    n_rows = {f: len(read_recordings([tmp_path / f]).popitem()[1]["query/nfe"].rows) for f in files}
+    assert n_rows == {"srv.a.rrd": 3, "srv.b.rrd": 1, "srv.c.rrd": 1, "srv.b-2.rrd": 1}
