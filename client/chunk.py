@@ -29,13 +29,15 @@ class Chunk:
     batch: int = 1
     attempts: int = 1  # 1 + retries it took
     failovers: int = 0  # times it moved to another replica
+    checkpoint: str = ""  # the checkpoint that made it ('<name>@<hash>'; '' in process or from an older server)
 
     @classmethod
     def from_reply(cls, rep, *, step: int, rtt_ms: float, attempts: int = 1, failovers: int = 0) -> "Chunk":
         """A Chunk from a protocol ActReply and the client's own measurements."""
         return cls(actions=rep.actions, energy_inv=rep.energy_inv, energy_var=rep.energy_var, step=step,
                    rtt_ms=rtt_ms, queue_ms=rep.queue_ms, infer_ms=rep.infer_ms, total_ms=rep.total_ms,
-                   replica=rep.replica, batch=rep.batch, attempts=attempts, failovers=failovers)
+                   replica=rep.replica, batch=rep.batch, attempts=attempts, failovers=failovers,
+                   checkpoint=rep.checkpoint)
 
 
 class PolicyError(Exception):

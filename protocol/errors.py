@@ -15,8 +15,11 @@ VERSION = "version"  # the peers speak different protocol versions
 OVERLOADED = "overloaded"  # the server's queue is full; retry later or on another replica
 INTERNAL = "internal"  # the server failed on a valid request (a bug); the message has the cause
 NON_FINITE_OUTPUT = "non_finite_output"  # the policy's chunk for this observation holds NaN or inf: never sent as ok
+UNAUTHORIZED = "unauthorized"  # an admin request without the server's admin token
+RELOAD_FAILED = "reload_failed"  # the new checkpoint could not be loaded or has another spec; the old one serves on
 
-ERROR_CODES = (BAD_REQUEST, BAD_SHAPE, NON_FINITE, TOO_LARGE, VERSION, OVERLOADED, INTERNAL, NON_FINITE_OUTPUT)
+ERROR_CODES = (BAD_REQUEST, BAD_SHAPE, NON_FINITE, TOO_LARGE, VERSION, OVERLOADED, INTERNAL, NON_FINITE_OUTPUT,
+               UNAUTHORIZED, RELOAD_FAILED)
 
 
 class ProtocolError(Exception):

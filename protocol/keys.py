@@ -58,6 +58,9 @@ class PolicyKeys:
     def stats(self, replica: str) -> str:
         return f"{self.base}/stats/{check_chunk(replica, 'replica id')}"
 
+    def admin(self, replica: str) -> str:
+        return f"{self.base}/admin/{check_chunk(replica, 'replica id')}"
+
     def alive(self, replica: str) -> str:
         return f"{self.base}/alive/{check_chunk(replica, 'replica id')}"
 

@@ -141,13 +141,14 @@ class ActReply:
     replica: str = ""
     batch: int = 1
     nfe: int = 1
+    checkpoint: str = ""  # which checkpoint made the chunk: '<name>@<first 12 hex of its weights' SHA-256>'
 
     def to_wire(self) -> dict:
         return {
             "v": PROTOCOL_VERSION, "type": "act_reply", "id": self.id, "actions": self.actions,
             "energy_inv": self.energy_inv, "energy_var": self.energy_var,
             "timing": {"queue_ms": self.queue_ms, "infer_ms": self.infer_ms, "total_ms": self.total_ms},
-            "replica": self.replica, "batch": self.batch, "nfe": self.nfe,
+            "replica": self.replica, "batch": self.batch, "nfe": self.nfe, "checkpoint": self.checkpoint,
         }
 
     @classmethod
@@ -162,6 +163,7 @@ class ActReply:
                 queue_ms=float(t.get("queue_ms", math.nan)), infer_ms=float(t.get("infer_ms", math.nan)),
                 total_ms=float(t.get("total_ms", math.nan)), replica=str(msg.get("replica", "")),
                 batch=int(msg.get("batch", 1)), nfe=int(msg.get("nfe", 0)),
+                checkpoint=str(msg.get("checkpoint") or ""),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise ProtocolError(BAD_REQUEST, f"malformed act_reply: {e}") from None
@@ -220,7 +222,49 @@ class Meta:
             raise ProtocolError(BAD_REQUEST, f"malformed meta message: {type(e).__name__}: {e}") from None
 
 
-def encode(msg: ActRequest | ActReply | ErrorReply | Meta) -> bytes:
+@dataclass
+class ReloadRequest:
+    """Admin: swap the replica to another checkpoint (``ckpt`` None: the one it was started with, read
+    again). Sent to ``<prefix>/<policy>/admin/<replica>``; ``token`` must equal the server's admin token."""
+
+    token: str
+    ckpt: str | None = None
+
+    def to_wire(self) -> dict:
+        return {"v": PROTOCOL_VERSION, "type": "reload", "token": self.token, "ckpt": self.ckpt}
+
+    @classmethod
+    def from_wire(cls, msg: Any) -> "ReloadRequest":
+        _header(msg, "reload")
+        token, ckpt = msg.get("token"), msg.get("ckpt")
+        if not isinstance(token, str) or len(token) > 1024:
+            raise ProtocolError(BAD_REQUEST, "field 'token' (the server's admin token) must be a string")
+        if ckpt is not None and (not isinstance(ckpt, str) or len(ckpt) > 4096):
+            raise ProtocolError(BAD_REQUEST, "field 'ckpt' must be a checkpoint directory path on the server, or nil")
+        return cls(token=token, ckpt=ckpt)
+
+
+@dataclass
+class ReloadReply:
+    """The replica now serves ``checkpoint`` (``previous`` before); ``load_s``: seconds to load and warm it."""
+
+    checkpoint: str
+    previous: str
+    load_s: float = 0.0
+    replica: str = ""
+
+    def to_wire(self) -> dict:
+        return {"v": PROTOCOL_VERSION, "type": "reload_reply", "checkpoint": self.checkpoint,
+                "previous": self.previous, "load_s": self.load_s, "replica": self.replica}
+
+    @classmethod
+    def from_wire(cls, msg: Any) -> "ReloadReply":
+        _header(msg, "reload_reply")
+        return cls(checkpoint=str(msg.get("checkpoint", "")), previous=str(msg.get("previous", "")),
+                   load_s=float(msg.get("load_s", 0.0)), replica=str(msg.get("replica", "")))
+
+
+def encode(msg: ActRequest | ActReply | ErrorReply | Meta | ReloadRequest | ReloadReply) -> bytes:
     """Bytes of one message."""
     return packb(msg.to_wire())
 

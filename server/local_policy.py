@@ -13,6 +13,11 @@ import numpy as np
 from koopmanflow.protocol import ArraySpec, PolicyMetadata
 
 
+def checkpoint_id(cfg: Mapping) -> str:
+    """'<name>@<first 12 hex of the weights' SHA-256>' (the content hash recorded in the checkpoint's config)."""
+    return f"{cfg.get('name', '?')}@{str(cfg.get('weights_sha256') or 'unhashed')[:12]}"
+
+
 class LocalPolicy:
     """Serve a `PolicyRuntime`. ``nfe`` overrides the checkpoint's default NFE (kf-serve --nfe)."""
 
@@ -31,7 +36,8 @@ class LocalPolicy:
             action_low=None if low is None else tuple(float(x) for x in low),
             action_high=None if high is None else tuple(float(x) for x in high),
             extra={"device": str(getattr(rt, "device", "cpu")), "freq_mask": list(getattr(rt, "freq_mask", []) or []),
-                   "model": {k: v for k, v in model_cfg.items() if isinstance(v, (int, float, str, bool))}},
+                   "model": {k: v for k, v in model_cfg.items() if isinstance(v, (int, float, str, bool))},
+                   "checkpoint": checkpoint_id(cfg)},
         )
 
     @classmethod

@@ -9,6 +9,7 @@ delay to a lone client. meta and stats are answered from the callback (no model 
 
 from __future__ import annotations
 
+import hmac
 import logging
 import os
 import queue
@@ -17,14 +18,16 @@ import time
 import traceback
 from collections import defaultdict
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import zenoh
 
 import koopmanflow
-from koopmanflow.protocol import (BAD_REQUEST, INTERNAL, NON_FINITE_OUTPUT, OVERLOADED, TOO_LARGE, ActReply,
-                                  ErrorReply, Limits, Meta, Policy, PolicyKeys, ProtocolError, decode_request, encode,
-                                  encode_stats, new_replica_id)
+from koopmanflow.protocol import (BAD_REQUEST, INTERNAL, NON_FINITE_OUTPUT, OVERLOADED, RELOAD_FAILED, TOO_LARGE,
+                                  UNAUTHORIZED, ActReply, ErrorReply, Limits, Meta, Policy, PolicyKeys, PolicyMetadata,
+                                  ProtocolError, ReloadReply, ReloadRequest, decode_request, encode, encode_stats,
+                                  new_replica_id, unpackb)
 from koopmanflow.protocol.policy import request_limit
 
 from .stats import ServerStats
@@ -47,6 +50,8 @@ class ServerConfig:
         `too_large` from the callback, before it is queued.
     busy_poll: the worker polls its queue (yielding the CPU between polls) instead of sleeping on it,
         so a request does not wait for the worker to be woken; it keeps a core busy even when idle.
+    admin_token: with a token (and a ``loader`` given to the server), ``<prefix>/<policy>/admin/<replica>``
+        takes reload requests that carry it; None: no admin key is declared.
     """
 
     prefix: str = "kf"
@@ -57,6 +62,7 @@ class ServerConfig:
     max_queue_bytes: int = 64 * 1024 * 1024
     limits: Limits | None = None
     busy_poll: bool = False
+    admin_token: str | None = None
 
     def __post_init__(self):
         if self.max_batch < 1:
@@ -75,10 +81,13 @@ class PolicyServer:
     """
 
     def __init__(self, policy: Policy, session: zenoh.Session, config: ServerConfig | None = None, *,
-                 telemetry=None):
+                 telemetry=None, loader: Callable[[str | None], Policy] | None = None):
         """``telemetry``: an optional ServerTelemetry (server/telemetry.py) told about every served chunk
-        after its reply went out (it only queues; the logging runs on its own thread)."""
+        after its reply went out (it only queues; the logging runs on its own thread).
+        ``loader(ckpt)``: makes the Policy a reload asks for (ckpt None: the one started with, read again)."""
         self.policy = policy
+        self.loader = loader
+        self._reload_lock = threading.Lock()
         self.telemetry = telemetry
         self.session = session
         self.config = config or ServerConfig()
@@ -87,11 +96,7 @@ class PolicyServer:
         self.keys = PolicyKeys(policy=self.config.name or self.meta_policy.name, prefix=self.config.prefix)
         self.stats = ServerStats()
         self.limits = self.config.limits or Limits(max_message_bytes=request_limit(self.meta_policy))
-        self.meta = Meta(
-            policy=self.meta_policy, replica=self.replica, max_batch=self.config.max_batch,
-            server_version=koopmanflow.__version__, max_message_bytes=self.limits.max_message_bytes,
-        )
-        self._meta_bytes = encode(self.meta)
+        self._set_meta(self.meta_policy)
         self._act_key = self.keys.act(self.replica)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._worker: threading.Thread | None = None
@@ -102,6 +107,48 @@ class PolicyServer:
         self._lock = threading.Lock()
         self._queued_bytes = 0
         self._bytes_lock = threading.Lock()
+
+    def _set_meta(self, mp: PolicyMetadata) -> None:
+        self.meta = Meta(
+            policy=mp, replica=self.replica, max_batch=self.config.max_batch,
+            server_version=koopmanflow.__version__, max_message_bytes=self.limits.max_message_bytes,
+            extra={"checkpoint": str(mp.extra.get("checkpoint", ""))},
+        )
+        self._meta_bytes = encode(self.meta)
+
+    @property
+    def checkpoint(self) -> str:
+        """Which checkpoint serves now ('<name>@<hash>', from the policy's metadata; '' if it says none)."""
+        return str(self.meta_policy.extra.get("checkpoint", ""))
+
+    def swap(self, policy: Policy) -> str:
+        """Serve ``policy`` from the next batch on; a batch already running finishes on the old one, and
+        nothing queued is dropped. Refused (ValueError, the old policy serving on) when its observation
+        or action spec differs. Returns the previous checkpoint id."""
+        old, new = self.meta_policy, policy.metadata
+        diff = [f for f in ("obs_spec", "action_dim", "horizon", "n_obs_steps", "n_action_steps")
+                if getattr(old, f) != getattr(new, f)]
+        if diff:
+            raise ValueError("the new checkpoint's " + ", ".join(
+                f"{f} {getattr(new, f)!r} differs from the served {getattr(old, f)!r}" for f in diff) +
+                "; a reload keeps the spec (start a new policy name for a new spec)")
+        previous = self.checkpoint
+        self.policy, self.meta_policy = policy, new  # the worker reads both once per batch
+        self._set_meta(new)
+        return previous
+
+    def reload(self, ckpt: str | None = None) -> ReloadReply:
+        """Load a policy with the loader (slow, off the worker: the old one serves meanwhile) and swap to
+        it. Raises RuntimeError (no loader) or ValueError / CheckpointError (the old policy serving on)."""
+        if self.loader is None:
+            raise RuntimeError("this server was started without a loader: it cannot reload")
+        with self._reload_lock:
+            t0 = time.perf_counter()
+            policy = self.loader(ckpt)
+            load_s = time.perf_counter() - t0
+            previous = self.swap(policy)
+        log.info("reloaded: %s -> %s (%.1f s)", previous, self.checkpoint, load_s)
+        return ReloadReply(checkpoint=self.checkpoint, previous=previous, load_s=round(load_s, 3), replica=self.replica)
 
     @property
     def act_key(self) -> str:
@@ -116,6 +163,8 @@ class PolicyServer:
         self._entities.append(s.declare_queryable(self.keys.meta, self._on_meta))
         self._entities.append(s.declare_queryable(self.keys.stats(self.replica), self._on_stats))
         self._act = s.declare_queryable(self._act_key, self._on_act)
+        if self.config.admin_token and self.loader is not None:
+            self._entities.append(s.declare_queryable(self.keys.admin(self.replica), self._on_admin))
         self._token = s.liveliness().declare_token(self.keys.alive(self.replica))
         return self
 
@@ -186,6 +235,32 @@ class PolicyServer:
         with self._bytes_lock:
             self._queued_bytes -= len(item[2])
 
+    def _on_admin(self, q: zenoh.Query) -> None:
+        """A reload request: checked here, run on a thread of its own (loading takes seconds), answered there."""
+        try:
+            payload = q.payload
+            req = ReloadRequest.from_wire(unpackb(b"" if payload is None else payload.to_bytes(), self.limits))
+        except ProtocolError as e:
+            return self._refuse(q, e.code, e.message)
+        if not hmac.compare_digest(req.token.encode(), str(self.config.admin_token).encode()):
+            return self._refuse(q, UNAUTHORIZED, "wrong admin token (kf-serve --admin-token)")
+
+        def run() -> None:
+            try:
+                rep = self.reload(req.ckpt)
+                q.reply(self.keys.admin(self.replica), encode(rep))
+            except Exception as e:  # a bad path, a corrupt file, another spec: the old policy serves on
+                log.error("reload of %s failed: %s", req.ckpt or "the started checkpoint", e)
+                self._refuse(q, RELOAD_FAILED, f"{type(e).__name__}: {e}; still serving {self.checkpoint}")
+                return
+            finally:
+                try:
+                    q.drop()
+                except Exception:
+                    pass
+
+        threading.Thread(target=run, name=f"kf-reload-{self.replica}", daemon=True).start()
+
     def _on_meta(self, q: zenoh.Query) -> None:
         with q:
             q.reply(self.keys.meta, self._meta_bytes)
@@ -241,7 +316,8 @@ class PolicyServer:
 
     def _process(self, batch: list) -> None:
         t_start = time.perf_counter()
-        limits, meta = self.limits, self.meta_policy
+        policy, limits, meta = self.policy, self.limits, self.meta_policy  # one policy per batch, even mid-swap
+        ckpt = str(meta.extra.get("checkpoint", ""))
         groups: dict[int, list] = defaultdict(list)
         for q, t_arr, raw in batch:
             try:
@@ -257,22 +333,23 @@ class PolicyServer:
                 continue
             groups[req.nfe or meta.default_nfe].append((q, t_arr, req, obs))
         for nfe, items in groups.items():
-            self._infer_group(nfe, items, t_start)
+            self._infer_group(policy, meta, ckpt, nfe, items, t_start)
 
-    def _infer_group(self, nfe: int, items: list, t_start: float) -> None:
+    def _infer_group(self, policy: Policy, meta: PolicyMetadata, ckpt: str, nfe: int, items: list,
+                     t_start: float) -> None:
         n = len(items)
         try:
             if n == 1:  # a copy: decoded arrays are read-only views on the message
                 stacked = {k: np.array(v[None]) for k, v in items[0][3].items()}
             else:
-                stacked = {k: np.stack([it[3][k] for it in items]) for k in self.meta_policy.obs_spec}
+                stacked = {k: np.stack([it[3][k] for it in items]) for k in meta.obs_spec}
             t0 = time.perf_counter()
-            out = self.policy.infer(stacked, nfe=nfe, seeds=[it[2].seed for it in items])
+            out = policy.infer(stacked, nfe=nfe, seeds=[it[2].seed for it in items])
             t1 = time.perf_counter()
             actions = np.asarray(out["actions"], dtype=np.float32)
             e_inv = np.asarray(out["energy_inv"], dtype=np.float32)
             e_var = np.asarray(out["energy_var"], dtype=np.float32)
-            T, A = self.meta_policy.horizon, self.meta_policy.action_dim
+            T, A = meta.horizon, meta.action_dim
             if actions.shape != (n, T, A) or e_inv.shape != (n, T) or e_var.shape != (n, T):
                 raise RuntimeError(f"policy returned actions {actions.shape}, energies {e_inv.shape}/{e_var.shape}; "
                                    f"expected ({n}, {T}, {A}) and ({n}, {T})")
@@ -295,7 +372,7 @@ class PolicyServer:
             total_ms = (time.perf_counter() - t_arr) * 1e3
             rep = ActReply(id=req.id, actions=actions[i], energy_inv=e_inv[i], energy_var=e_var[i],
                            queue_ms=queue_ms, infer_ms=infer_ms, total_ms=total_ms, replica=self.replica,
-                           batch=n, nfe=nfe)
+                           batch=n, nfe=nfe, checkpoint=ckpt)
             try:
                 q.reply(self._act_key, encode(rep))
                 self.stats.replied(queue_ms, total_ms)

@@ -1,6 +1,11 @@
 """`kf-serve`: load a checkpoint, warm it up and serve it over Zenoh until SIGINT / SIGTERM.
 
-    kf-serve --ckpt ckpts/bucket [--name bucket] [--listen tcp/0.0.0.0:7447] [--max-batch 16] [--rerun MODE]
+    kf-serve --ckpt checkpoints/dexart-bucket-small [--name NAME] [--listen tcp/0.0.0.0:7447] [--max-batch 16]
+             [--rerun MODE] [--admin-token TOKEN]
+
+Reload without downtime: SIGHUP (or a reload request on ``<prefix>/<policy>/admin/<replica>`` carrying
+the admin token, e.g. from kf-reload) loads the checkpoint again (the ``--ckpt`` path, or the one the
+request names) while the old one serves, then swaps between two batches; nothing queued is dropped.
 
 A thin layer over :func:`serve`, which tests call directly.
 """
@@ -10,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import signal
 import sys
 import threading
@@ -44,6 +50,7 @@ class ServeArgs:
     max_message_bytes: int | None = None  # None: from the policy's spec (protocol.policy.request_limit)
     max_queue_bytes: int = 64 * 1024 * 1024
     shared_memory: bool = False
+    admin_token: str | None = None  # enables reload requests on <prefix>/<policy>/admin/<replica>
 
     def transport(self) -> TransportSettings:
         """--listen if given; else, in peer mode, what the --zenoh-config file names, else DEFAULT_LISTEN
@@ -55,8 +62,9 @@ class ServeArgs:
                                  fallback_listen=[DEFAULT_LISTEN] if self.mode == "peer" else None)
 
 
-def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
-    """Serve until ``stop`` is set; returns the final stats. ``on_ready(server)`` runs once serving."""
+def serve(args: ServeArgs, stop: threading.Event, on_ready=None, reload: threading.Event | None = None) -> dict:
+    """Serve until ``stop`` is set; returns the final stats. ``on_ready(server)`` runs once serving.
+    Each time ``reload`` is set (kf-serve: SIGHUP) the ``--ckpt`` checkpoint is loaded again and swapped in."""
     from koopmanflow.client.session import listening_on, open_session
     from koopmanflow.client.telemetry import parse_rerun_mode
     from koopmanflow.protocol import Limits
@@ -84,13 +92,37 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
         if telemetry is not None:
             telemetry.close()
         raise
+    served_name = policy.metadata.name
+
+    def loader(ckpt: str | None):
+        new = LocalPolicy.load(ckpt or args.ckpt, device=args.device, nfe=args.nfe, name=served_name,
+                               threads=args.threads)
+        new.warmup()
+        return new
+
     try:
         server = PolicyServer(policy, session, ServerConfig(prefix=args.prefix, name=args.name,
                                                             replica=args.replica, max_batch=args.max_batch,
                                                             max_queue=args.max_queue, busy_poll=args.busy_poll,
                                                             max_queue_bytes=args.max_queue_bytes,
-                                                            limits=Limits(max_message_bytes=limit)),
-                              telemetry=telemetry)
+                                                            limits=Limits(max_message_bytes=limit),
+                                                            admin_token=args.admin_token),
+                              telemetry=telemetry, loader=loader)
+
+        def on_hup() -> None:  # SIGHUP: the --ckpt path again (the file may have been replaced)
+            while not stop.is_set():
+                if reload.wait(0.2):
+                    reload.clear()
+                    try:
+                        rep = server.reload(None)
+                        print(f"kf-serve: reloaded {args.ckpt}: now {rep.checkpoint} (was {rep.previous}, "
+                              f"{rep.load_s:.1f} s)", flush=True)
+                    except Exception as e:
+                        print(f"kf-serve: reload of {args.ckpt} failed, still serving {server.checkpoint}: {e}",
+                              flush=True)
+
+        if reload is not None:
+            threading.Thread(target=on_hup, name="kf-sighup", daemon=True).start()
         with server:
             md = policy.metadata
             where = listening_on(settings)
@@ -99,7 +131,9 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None) -> dict:
                   f"A={md.action_dim}, nfe {md.default_nfe}, {args.device}) on {server.act_key} | "
                   f"{settings.mode} listening on {where}{via} | max-batch {args.max_batch} | requests <= {limit} B | "
                   f"{'shared memory | ' if args.shared_memory else ''}"
-                  f"{'busy-poll worker | ' if args.busy_poll else ''}replica {server.replica}", flush=True)
+                  f"{'busy-poll worker | ' if args.busy_poll else ''}"
+                  f"{'admin on ' + server.keys.admin(server.replica) + ' | ' if args.admin_token else ''}"
+                  f"checkpoint {server.checkpoint} | replica {server.replica}", flush=True)
             if on_ready is not None:
                 on_ready(server)
             stop.wait()
@@ -140,6 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="queued request bytes beyond which it answers overloaded (default 64 MiB)")
     ap.add_argument("--shared-memory", action="store_true",
                     help="Zenoh shared memory with same-host clients (off by default: each such session maps 16 MiB)")
+    ap.add_argument("--admin-token", default=os.environ.get("KF_ADMIN_TOKEN"), metavar="TOKEN",
+                    help="accept reload requests carrying this token on <prefix>/<policy>/admin/<replica> "
+                         "(default: $KF_ADMIN_TOKEN; none: no admin key). SIGHUP reloads --ckpt either way")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config, loaded first")
     ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
     ap.add_argument("--busy-poll", action="store_true",
@@ -163,12 +200,14 @@ def main(argv: list[str] | None = None) -> int:
                      zenoh_config=a.zenoh_config, low_latency=a.low_latency, busy_poll=a.busy_poll, replica=a.replica,
                      threads=a.threads, rerun=a.rerun, rerun_web_port=a.rerun_web_port,
                      max_message_bytes=a.max_message_bytes, max_queue_bytes=a.max_queue_bytes,
-                     shared_memory=a.shared_memory)
-    stop = threading.Event()
+                     shared_memory=a.shared_memory, admin_token=a.admin_token)
+    stop, hup = threading.Event(), threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, lambda *_: hup.set())
     try:
-        serve(args, stop)
+        serve(args, stop, reload=hup)
     except Exception as e:  # CheckpointError, bad flags, port in use: one clear line, no traceback
         if type(e).__name__ not in ("CheckpointError", "ValueError", "RuntimeError", "FileNotFoundError"):
             raise
