@@ -87,7 +87,7 @@ class ZeroPolicy:
 
 
 def run_server(args) -> None:
-    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol.session import open_session
     from koopmanflow.protocol import ActReply, encode
     from koopmanflow.server.local_policy import LocalPolicy
     from koopmanflow.server.policy_server import PolicyServer, ServerConfig
@@ -250,7 +250,7 @@ def measure_spin(args, ckpt, tmp: Path) -> dict:
     """Both sides polling: PolicyServer(busy_poll=True) in a fresh server process (alone on the machine,
     since its worker keeps a core busy) and PolicyClient(busy_poll=True); the raw query in the same rounds."""
     from koopmanflow.client import PolicyClient
-    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol.session import open_session
 
     ep = free_endpoint()
     server, _ = start_server(args, ckpt, ep, tmp, spin_only=True)
@@ -279,7 +279,7 @@ def measure_spin(args, ckpt, tmp: Path) -> dict:
 
 def run_client(args) -> dict:
     from koopmanflow.client import PolicyClient
-    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol.session import open_session
     from koopmanflow.policy.runtime import make_random_checkpoint
 
     load_before = os.getloadavg()[0]  # other jobs on the machine inflate every latency here: recorded

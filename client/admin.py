@@ -21,7 +21,7 @@ from koopmanflow.protocol import (ProtocolError, ReloadReply, ReloadRequest, Tra
 from koopmanflow.protocol.messages import ErrorReply
 
 from .chunk import PolicyError
-from .session import open_session
+from koopmanflow.protocol.session import open_session
 
 
 def live_replicas(session: zenoh.Session, keys, timeout: float = 2.0) -> list[str]:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from koopmanflow.protocol import TransportSettings
 
 from .chunk import HandshakeError, PolicyError, PolicyTimeout
+from .runner import make_env
 from .obs_stack import SpecMismatch
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -50,7 +51,7 @@ class ClientArgs:
     stop_on_success: bool = False
     progress: bool = True
     image: bool = False  # ask the env for camera images too (logged to Rerun; a policy may ignore them)
-    rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (client/telemetry.py)
+    rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (koopmanflow/rerun_io.py)
     rerun_web_port: int = 9090
 
     def __post_init__(self):
@@ -58,22 +59,6 @@ class ClientArgs:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
         if self.instances not in (None, "seen", "unseen"):
             raise ValueError(f"--instances must be 'seen' or 'unseen', got {self.instances!r}")
-
-
-def make_env(env_id: str, instances: str | None = None, render: bool = False, image: bool = False):
-    """Build an env from koopmanflow.envs (imported only here: the base install has no MuJoCo)."""
-    try:
-        from koopmanflow.envs import make_env as _make
-    except ImportError as e:
-        raise SystemExit(f"--env needs the simulated envs: pip install 'koopmanflow[envs]' ({e})") from None
-    kw = {}
-    if instances is not None:
-        kw["instances"] = instances
-    if render:
-        kw["render_mode"] = "rgb_array"
-    if image:
-        kw["image"] = True
-    return _make(env_id, **kw)
 
 
 def _finite(x):
@@ -92,7 +77,7 @@ def run_client(args: ClientArgs) -> dict:
     from .policy_client import PolicyClient
     from .runner import run_episodes
 
-    from .telemetry import parse_rerun_mode
+    from koopmanflow.rerun_io import parse_rerun_mode
 
     settings = TransportSettings(mode=args.mode, connect=list(args.connect), listen=[],
                                  config_file=args.zenoh_config, low_latency=args.low_latency,

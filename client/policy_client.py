@@ -30,7 +30,7 @@ from koopmanflow.protocol import (OVERLOADED, TOO_LARGE, ActReply, ActRequest, E
                                   parse_policy_key)
 
 from .chunk import Chunk, HandshakeError, PolicyError, PolicyTimeout
-from .session import open_session
+from koopmanflow.protocol.session import open_session
 
 log = logging.getLogger("koopmanflow.client")
 

@@ -20,6 +20,23 @@ import numpy as np
 from .chunk import ChunkSource
 from .gym_wrapper import PolicyEnv
 
+
+def make_env(env_id: str, instances: str | None = None, render: bool = False, image: bool = False):
+    """Build an env from koopmanflow.envs (imported only here: the base install has no MuJoCo)."""
+    try:
+        from koopmanflow.envs import make_env as _make
+    except ImportError as e:
+        raise SystemExit(f"--env needs the simulated envs: pip install 'koopmanflow[envs]' ({e})") from None
+    kw = {}
+    if instances is not None:
+        kw["instances"] = instances
+    if render:
+        kw["render_mode"] = "rgb_array"
+    if image:
+        kw["image"] = True
+    return _make(env_id, **kw)
+
+
 log = logging.getLogger("koopmanflow.client")
 
 

@@ -133,6 +133,9 @@ class TrainConfig:
     teacher_dt: str = "zero"
     """event variable the EMA teacher sees in the CT target and L_decoupled / L_reg: same (the student's dt) |
     zero (the instantaneous flow field, dt = 0; the paper writes v_ema(X_t', t') without dt)."""
+    anchor_dt: str = "zero"
+    """event variable of the EMA teacher in L_CT_inv and L_var_flow, the terms at the student's own point
+    (X_t, t): zero (as ``teacher_dt``) | same (the student's dt: the teacher's own jump, an EMA anchor)."""
     cross_at_end: str = "skip"
     """skip: L_inv_cross, L_temp_diff and L_change_rate leave out the CT samples with t' = 1, where the
     teacher's velocity E[X_1 - X_0 | X_1] = X_1 is not the flow's X_1 - X_0 (ours) | keep: all samples."""
@@ -162,6 +165,8 @@ class TrainConfig:
             raise ConfigError(f"r_ct must be in [0, 1), got {self.r_ct}")
         if self.teacher_dt not in ("same", "zero"):
             raise ConfigError(f"teacher_dt must be 'same' or 'zero', got {self.teacher_dt!r}")
+        if self.anchor_dt not in ("same", "zero"):
+            raise ConfigError(f"anchor_dt must be 'same' or 'zero', got {self.anchor_dt!r}")
         if self.cross_at_end not in ("skip", "keep"):
             raise ConfigError(f"cross_at_end must be 'skip' or 'keep', got {self.cross_at_end!r}")
         if self.fm_t_dist not in ("uniform", "beta"):

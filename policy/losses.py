@@ -132,13 +132,14 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
         with torch.no_grad(), record_function("kf/teacher"):
             tc, ttok = teacher.encode_obs(_take(obs, slice(0, n_ct)))
             dt_te = dt_ct if cfg.teacher_dt == "same" else torch.zeros_like(dt_ct)
+            dt_an = dt_ct if cfg.anchor_dt == "same" else torch.zeros_like(dt_ct)  # at the student's own point
             if model.has_hkffn and cfg.use_decoupled and cfg.shortcuts:  # teacher at (X_t', t') and at (X_t, t): one batched call
-                both = teacher.velocity(torch.cat([x_t2, xt_c]), torch.cat([t2_ct, t_ct]), torch.cat([dt_te, dt_te]),
+                both = teacher.velocity(torch.cat([x_t2, xt_c]), torch.cat([t2_ct, t_ct]), torch.cat([dt_te, dt_an]),
                                         torch.cat([tc, tc]), torch.cat([ttok, ttok]))
                 te2, te1 = _halves(both, n_ct)
             else:
                 te2 = teacher.velocity(x_t2, t2_ct, dt_te, tc, ttok)
-                te1 = teacher.velocity(xt_c, t_ct, dt_te, tc, ttok) if (model.has_hkffn and cfg.use_decoupled) else None
+                te1 = teacher.velocity(xt_c, t_ct, dt_an, tc, ttok) if (model.has_hkffn and cfg.use_decoupled) else None
             target = ct_target(xt_c, t_ct, x_t2, t2_ct, te2.v)
         parts["ct"] = F.mse_loss(out.v[:n_ct], target)
         if model.has_hkffn:

@@ -75,7 +75,7 @@ Recording = dict[str, Entity]  # entity path (no leading '/') -> Entity
 
 def read_recordings(paths) -> dict[str, Recording]:
     """{recording id: {entity path: Entity}} of the recordings in the .rrd files, merged by id."""
-    from koopmanflow.client.telemetry import import_rerun
+    from koopmanflow.rerun_io import import_rerun
 
     import_rerun()  # analytics off before rerun loads
     from rerun.chunk import RrdReader

@@ -22,7 +22,7 @@ def run_router(listen: list[str] | None, stop: threading.Event, config_file: str
                low_latency: bool = False, on_ready=None, shared_memory: bool = False,
                max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> None:
     """Run a router until ``stop`` is set. No ``listen``: the config file's endpoints, else DEFAULT_LISTEN."""
-    from koopmanflow.client.session import listening_on, open_session
+    from koopmanflow.protocol.session import listening_on, open_session
 
     settings = TransportSettings(mode="router", listen=list(listen) if listen else None, config_file=config_file,
                                  low_latency=low_latency, fallback_listen=[DEFAULT_LISTEN], shared_memory=shared_memory,

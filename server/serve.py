@@ -45,7 +45,7 @@ class ServeArgs:
     busy_poll: bool = False  # the worker polls its queue (one core kept busy)
     replica: str | None = None
     threads: int | None = None
-    rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (client/telemetry.py)
+    rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (koopmanflow/rerun_io.py)
     rerun_web_port: int = 9090
     max_message_bytes: int | None = None  # None: from the policy's spec (protocol.policy.request_limit)
     max_queue_bytes: int = 64 * 1024 * 1024
@@ -65,8 +65,8 @@ class ServeArgs:
 def serve(args: ServeArgs, stop: threading.Event, on_ready=None, reload: threading.Event | None = None) -> dict:
     """Serve until ``stop`` is set; returns the final stats. ``on_ready(server)`` runs once serving.
     Each time ``reload`` is set (kf-serve: SIGHUP) the ``--ckpt`` checkpoint is loaded again and swapped in."""
-    from koopmanflow.client.session import listening_on, open_session
-    from koopmanflow.client.telemetry import parse_rerun_mode
+    from koopmanflow.protocol.session import listening_on, open_session
+    from koopmanflow.rerun_io import parse_rerun_mode
     from koopmanflow.protocol import Limits
     from koopmanflow.protocol.policy import request_limit
 

@@ -28,7 +28,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from koopmanflow.client.telemetry import (DEFAULT_WEB_PORT, TIMELINE, LogWorker, RerunMode, RerunOutput,
+from koopmanflow.rerun_io import (DEFAULT_WEB_PORT, TIMELINE, LogWorker, RerunMode, RerunOutput,
                                           default_blueprint, parse_rerun_mode)
 from koopmanflow.protocol import PolicyMetadata
 

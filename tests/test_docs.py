@@ -5,7 +5,7 @@
   block's 7447 replaced by that port); the others just run. Each block runs in a fresh
   `python -c` process.
 - every command line in a ```bash block that starts with one of the project's commands (kf-train,
-  kf-serve, kf-client, kf-router, kf-collect, kf-analyze, kf-eval) parses with that command's own
+  kf-serve, kf-client, kf-router, kf-collect, kf-analyze, kf-eval, kf-reload) parses with that command's own
   argparse parser: trailing `# ...` comments are stripped, backslash continuations joined, and
   leading `VAR=value` words skipped. No line is skipped for placeholders: the docs keep
   placeholders (`<replica>`, `[--json PATH]`) out of ```bash blocks, in prose or plain ``` blocks.
@@ -37,7 +37,7 @@ BIN = Path(sys.executable).parent
 CKPT = ROOT / "checkpoints" / "dexart-bucket-small"
 ENV = {**os.environ, "MUJOCO_GL": "egl", "RERUN_ANALYTICS": "false", "OMP_NUM_THREADS": "1",
        "PYTHONUNBUFFERED": "1"}
-TOOLS = ("kf-train", "kf-serve", "kf-client", "kf-router", "kf-collect", "kf-analyze", "kf-eval")
+TOOLS = ("kf-train", "kf-serve", "kf-client", "kf-router", "kf-collect", "kf-analyze", "kf-eval", "kf-reload")
 FENCE = re.compile(r"^\s*```\s*([\w+-]*)\s*$")
 
 
@@ -175,7 +175,7 @@ def build_parser(tool: str) -> argparse.ArgumentParser:
     elif tool == "kf-client":
         from koopmanflow.client.cli import build_parser as b
     elif tool == "kf-eval":
-        from koopmanflow.client.evaluate import build_parser as b
+        from koopmanflow.server.evaluate import build_parser as b
     elif tool == "kf-router":
         from koopmanflow.server.router import build_parser as b
     elif tool == "kf-collect":
@@ -183,6 +183,9 @@ def build_parser(tool: str) -> argparse.ArgumentParser:
         return _parser_of_main(main)
     elif tool == "kf-analyze":
         from koopmanflow.server.analyze import main
+        return _parser_of_main(main)
+    elif tool == "kf-reload":
+        from koopmanflow.client.admin import main
         return _parser_of_main(main)
     else:
         raise KeyError(tool)

@@ -58,7 +58,7 @@ def dummy_obs(value: float, n_obs_steps: int = 1) -> dict:
 
 
 def main(argv=None) -> int:
-    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol.session import open_session
     from koopmanflow.server.policy_server import PolicyServer, ServerConfig
 
     ap = argparse.ArgumentParser()

@@ -32,7 +32,7 @@ SCRIPT = textwrap.dedent("""
 def test_install_without_extras_imports_client_and_protocol_only(tmp_path):
     from dummy_server import DummyPolicy
 
-    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol.session import open_session
     from koopmanflow.protocol import TransportSettings
     from koopmanflow.server.policy_server import PolicyServer
 

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from koopmanflow.client.telemetry import LogWorker, RerunMode, disable_analytics, parse_rerun_mode
+from koopmanflow.rerun_io import LogWorker, RerunMode, disable_analytics, parse_rerun_mode
 
 
 @pytest.mark.parametrize("text, expected", [

@@ -90,7 +90,8 @@ def _manual(model, teacher, obs, x1, cfg, seed):
     dt_te = dt if cfg.teacher_dt == "same" else torch.zeros(n)  # the teacher's event variable
     with torch.no_grad():
         te2 = teacher(obs_slice(obs, 0, n), xt2, t2, dt_te)
-        te1 = teacher(obs_slice(obs, 0, n), xt, t_ct, dt_te)
+        dt_an = dt if cfg.anchor_dt == "same" else torch.zeros(n)  # at the student's own point
+        te1 = teacher(obs_slice(obs, 0, n), xt, t_ct, dt_an)
     target = (xt2 + (1 - t2)[:, None, None] * te2.v - xt) / (1 - t_ct)[:, None, None]
     mu = st.v_inv.mean(0, keepdim=True)
     k = (t2 < 1) if cfg.cross_at_end == "skip" else torch.ones(n, dtype=torch.bool)  # samples of the t' terms
@@ -127,8 +128,9 @@ def test_each_loss_term_matches_the_formulas():
     obs = {"agent_pos": torch.randn(B, 2, 5)}
     x1 = torch.randn(B, 4, 3)
     seen = {}
-    for teacher_dt, at_end in (("zero", "skip"), ("same", "skip"), ("zero", "keep")):
-        cfg = dataclasses.replace(p.train, teacher_dt=teacher_dt, cross_at_end=at_end)
+    for teacher_dt, at_end, anchor in (("zero", "skip", "zero"), ("same", "skip", "zero"), ("zero", "keep", "zero"),
+                                       ("zero", "skip", "same")):
+        cfg = dataclasses.replace(p.train, teacher_dt=teacher_dt, cross_at_end=at_end, anchor_dt=anchor)
         total, parts = fused_loss(model, teacher, obs, x1, cfg, torch.Generator().manual_seed(7))
         want = _manual(model, teacher, obs, x1, cfg, 7)
         assert set(parts) == set(want)
@@ -137,9 +139,12 @@ def test_each_loss_term_matches_the_formulas():
             assert math.isfinite(parts[k])
         assert total.item() == pytest.approx(sum(want.values()), rel=1e-4)
         assert parts["var_flow"] > 0 and parts["ct_inv"] > 0
-        seen[teacher_dt, at_end] = parts
-    assert seen["zero", "skip"]["ct"] != pytest.approx(seen["same", "skip"]["ct"], rel=1e-4)  # the teacher's dt really changes the target
-    assert seen["zero", "skip"]["inv_cross"] != pytest.approx(seen["zero", "keep"]["inv_cross"], rel=1e-4)  # t' = 1 left out
+        seen[teacher_dt, at_end, anchor] = parts
+    base = seen["zero", "skip", "zero"]
+    assert base["ct"] != pytest.approx(seen["same", "skip", "zero"]["ct"], rel=1e-4)  # the teacher's dt changes the target
+    assert base["inv_cross"] != pytest.approx(seen["zero", "keep", "zero"]["inv_cross"], rel=1e-4)  # t' = 1 left out
+    assert base["ct_inv"] != pytest.approx(seen["zero", "skip", "same"]["ct_inv"], rel=1e-4)  # the anchor's dt
+    assert base["ct"] == pytest.approx(seen["zero", "skip", "same"]["ct"], rel=1e-6)
 
 
 def test_switches_drop_terms():

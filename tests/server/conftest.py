@@ -10,7 +10,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "client"))
 from dummy_server import DummyPolicy  # noqa: E402
 from loopback import free_port  # noqa: E402
 
-from koopmanflow.client.session import open_session  # noqa: E402
+from koopmanflow.protocol.session import open_session  # noqa: E402
 from koopmanflow.protocol import TransportSettings  # noqa: E402
 from koopmanflow.server.policy_server import PolicyServer, ServerConfig  # noqa: E402
 

@@ -28,3 +28,9 @@ def test_compose_default_checkpoint_is_the_bundled_one():
     text = (ROOT / "docker" / "compose.yaml").read_text()
     default = re.search(r"\$\{CKPT:-([^}]+)\}", text).group(1)
     assert (ROOT / "docker" / default / "config.json").exists(), default  # relative to docker/
+
+
+def test_server_image_takes_the_torch_index_as_a_build_argument():
+    text = (ROOT / "docker" / "Dockerfile.server").read_text()
+    assert "ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu" in text
+    assert '--index-url "${TORCH_INDEX}"' in text and "--build-arg TORCH_INDEX=" in text

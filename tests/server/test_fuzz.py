@@ -27,7 +27,7 @@ def served():
     """One server and one wire client for the whole module (hypothesis calls the test many times)."""
     from loopback import free_port
 
-    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol.session import open_session
     from koopmanflow.protocol import TransportSettings
     from koopmanflow.server.policy_server import PolicyServer
 

@@ -8,7 +8,7 @@ import pytest
 import zenoh
 from dummy_server import DummyPolicy, dummy_obs
 
-from koopmanflow.client.session import zenoh_config
+from koopmanflow.protocol.session import zenoh_config
 from koopmanflow.protocol import (BAD_REQUEST, PROTOCOL_VERSION, ActReply, ActRequest, ErrorReply, ProtocolError,
                                   decode_reply, decode_request, encode, packb)
 from koopmanflow.server.serve import DEFAULT_LISTEN, ServeArgs
@@ -163,7 +163,7 @@ def test_zenoh_drops_what_is_far_over_the_limit_before_holding_it():
     reaches the server (the sender's query times out), one a little larger is answered too_large."""
     from loopback import free_port
 
-    from koopmanflow.client.session import open_session
+    from koopmanflow.protocol.session import open_session
     from koopmanflow.protocol import TransportSettings
     from koopmanflow.server.serve import serve
     ep = f"tcp/127.0.0.1:{free_port()}"

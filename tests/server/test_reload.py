@@ -20,7 +20,7 @@ pytest.importorskip("torch")
 from koopmanflow.client import PolicyClient  # noqa: E402
 from koopmanflow.client.admin import live_replicas, reload_replica  # noqa: E402
 from koopmanflow.client.chunk import PolicyError  # noqa: E402
-from koopmanflow.client.session import open_session  # noqa: E402
+from koopmanflow.protocol.session import open_session  # noqa: E402
 from koopmanflow.policy.runtime import make_random_checkpoint  # noqa: E402
 from koopmanflow.protocol import TransportSettings  # noqa: E402
 from koopmanflow.server.local_policy import checkpoint_id  # noqa: E402

@@ -94,8 +94,7 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
              instances: str | None = None, seed: int = DEFAULT_SEED, video: str | None = None, serve: bool = False,
              threads: int = 1, max_steps: int | None = None, progress: bool = True) -> dict[str, Any]:
     """Run the episodes and return the result record (what ``--json`` writes)."""
-    from .cli import make_env
-    from .runner import run_episodes
+    from koopmanflow.client.runner import make_env, run_episodes
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
@@ -115,15 +114,15 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
         if serve:
             from koopmanflow.protocol import TransportSettings
 
-            from .policy_client import PolicyClient
+            from koopmanflow.client.policy_client import PolicyClient
 
             server, ep = _start_server(ckpt, nfe, threads)
             source = PolicyClient.connect(None, settings=TransportSettings(connect=[ep], listen=[]), timeout=5.0,
                                           connect_timeout=60.0)
         else:
-            from koopmanflow.server.local_policy import LocalPolicy
+            from .local_policy import LocalPolicy
 
-            from .inprocess import InProcessSource
+            from koopmanflow.client.inprocess import InProcessSource
 
             policy = LocalPolicy.load(ckpt, nfe=nfe, threads=threads)
             policy.warmup()

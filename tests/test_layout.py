@@ -1,0 +1,58 @@
+"""The packages' boundaries, read from their import statements: the client needs nothing of the server
+or the model; the server uses the client's episode runner, in-process source and (for kf-eval
+--serve) its PolicyClient only; the protocol imports zenoh in protocol/session.py alone and never
+torch; Rerun plumbing both sides share lives in koopmanflow/rerun_io.py."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PKG = {"protocol": "koopmanflow.protocol", "client": "koopmanflow.client", "server": "koopmanflow.server",
+       "policy": "koopmanflow.policy", "envs": "koopmanflow.envs"}
+
+
+def imports(path: Path, package: str) -> set[str]:
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:  # relative: resolve against the module's package
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            out.add(mod)
+            out.update(f"{mod}.{a.name}" for a in node.names)  # `from pkg import module`
+    return out
+
+
+def modules(folder: str):
+    for p in sorted((ROOT / folder).glob("*.py")):
+        yield p, imports(p, PKG[folder])
+
+
+@pytest.mark.parametrize("path,imps", list(modules("client")), ids=lambda x: getattr(x, "name", ""))
+def test_client_imports_nothing_of_server_or_policy(path, imps):
+    bad = sorted(m for m in imps if m.startswith(("koopmanflow.server", "koopmanflow.policy")))
+    assert not bad, f"{path.name} imports {bad}"
+
+
+ALLOWED_FROM_CLIENT = {"koopmanflow.client.runner", "koopmanflow.client.inprocess"}
+
+
+@pytest.mark.parametrize("path,imps", list(modules("server")), ids=lambda x: getattr(x, "name", ""))
+def test_server_uses_only_the_clients_runner_and_in_process_source(path, imps):
+    allowed = ALLOWED_FROM_CLIENT | ({"koopmanflow.client.policy_client"} if path.name == "evaluate.py" else set())
+    used = {m.rsplit(".", 1)[0] if m.count(".") > 2 else m for m in imps if m.startswith("koopmanflow.client")}
+    assert used <= allowed, f"{path.name} imports {sorted(used - allowed)} of the client"
+
+
+@pytest.mark.parametrize("path,imps", list(modules("protocol")), ids=lambda x: getattr(x, "name", ""))
+def test_protocol_imports_zenoh_only_in_session_and_never_torch(path, imps):
+    roots = {m.split(".")[0] for m in imps}
+    assert "torch" not in roots and "mujoco" not in roots
+    assert "zenoh" not in roots or path.name == "session.py", f"{path.name} imports zenoh"
+    assert not any(m.startswith(("koopmanflow.client", "koopmanflow.server", "koopmanflow.policy")) for m in imps)
