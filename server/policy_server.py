@@ -207,11 +207,18 @@ class PolicyServer:
 
     # ---------------------------------------------------------------- Zenoh callbacks (keep them short)
     def _on_act(self, q: zenoh.Query) -> None:
+        payload = q.payload
+        self.submit(b"" if payload is None else payload.to_bytes(), q)
+
+    def submit(self, raw: bytes, responder) -> None:
+        """Queue one encoded act request for the worker, or refuse it at once (too large, queue full,
+        shutting down). ``responder`` is answered exactly once, from the worker or from here: a
+        zenoh.Query, or any object with the same ``reply(key, bytes)``, ``reply_err(bytes)`` and
+        ``drop()`` (another front end that feeds this server's batching worker)."""
         self.stats.arrived()
         t_arr = time.perf_counter()
-        payload = q.payload
-        raw = b"" if payload is None else payload.to_bytes()
         n, limit = len(raw), self.limits.max_message_bytes
+        q = responder
         if self._stopped.is_set():
             self._refuse(q, OVERLOADED, "the replica is shutting down; retry on another replica")
         elif n > limit:
