@@ -1,11 +1,14 @@
 """`kf-serve`: load a checkpoint, warm it up and serve it over Zenoh until SIGINT / SIGTERM.
 
     kf-serve --ckpt checkpoints/dexart-bucket-small [--name NAME] [--listen tcp/0.0.0.0:7447] [--max-batch 16]
-             [--rerun MODE] [--admin-token TOKEN]
+             [--rerun MODE] [--admin-token TOKEN] [--openpi-port 8000 [--openpi-host H] [--openpi-api-key KEY]]
 
 Reload without downtime: SIGHUP (or a reload request on ``<prefix>/<policy>/admin/<replica>`` carrying
 the admin token, e.g. from kf-reload) loads the checkpoint again (the ``--ckpt`` path, or the one the
 request names) while the old one serves, then swaps between two batches; nothing queued is dropped.
+
+With ``--openpi-port`` it also serves openpi's websocket protocol (server/openpi_ws.py) on
+``--openpi-host`` (default 127.0.0.1), through the same batching worker as Zenoh.
 
 A thin layer over :func:`serve`, which tests call directly.
 """
@@ -51,6 +54,9 @@ class ServeArgs:
     max_queue_bytes: int = 64 * 1024 * 1024
     shared_memory: bool = False
     admin_token: str | None = None  # enables reload requests on <prefix>/<policy>/admin/<replica>
+    openpi_port: int | None = None  # None: no openpi websocket endpoint (server/openpi_ws.py); 0: a free port
+    openpi_host: str = "127.0.0.1"
+    openpi_api_key: str | None = None  # required from openpi clients (Authorization: Api-Key <key>) when set
 
     def transport(self) -> TransportSettings:
         """--listen if given; else, in peer mode, what the --zenoh-config file names, else DEFAULT_LISTEN
@@ -124,6 +130,11 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None, reload: threadi
         if reload is not None:
             threading.Thread(target=on_hup, name="kf-sighup", daemon=True).start()
         with server:
+            openpi = None
+            if args.openpi_port is not None:  # after the worker runs; stopped before it (finally below)
+                from .openpi_ws import OpenpiEndpoint, describe
+                openpi = OpenpiEndpoint(server, host=args.openpi_host, port=args.openpi_port,
+                                        api_key=args.openpi_api_key).start()
             md = policy.metadata
             where = listening_on(settings)
             via = f" via {', '.join(settings.connect)}" if settings.connect else ""
@@ -134,9 +145,15 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None, reload: threadi
                   f"{'busy-poll worker | ' if args.busy_poll else ''}"
                   f"{'admin on ' + server.keys.admin(server.replica) + ' | ' if args.admin_token else ''}"
                   f"checkpoint {server.checkpoint} | replica {server.replica}", flush=True)
-            if on_ready is not None:
-                on_ready(server)
-            stop.wait()
+            try:
+                if openpi is not None:
+                    print(describe(openpi), flush=True)
+                if on_ready is not None:
+                    on_ready(server)
+                stop.wait()
+            finally:
+                if openpi is not None:
+                    openpi.stop()
         final = server.stats.snapshot()
     finally:
         session.close()
@@ -189,6 +206,14 @@ def build_parser() -> argparse.ArgumentParser:
                          "serve[:PORT] (gRPC proxy + web viewer on 127.0.0.1) | connect[:URL] | save:PATH.rrd "
                          "(one file per recording: PATH.<recording>.rrd)")
     ap.add_argument("--rerun-web-port", type=int, default=9090, help="web viewer port of --rerun serve")
+    ap.add_argument("--openpi-port", type=int, default=None, metavar="PORT",
+                    help="also serve openpi's websocket protocol on this port, so an unmodified openpi-client "
+                         "WebsocketClientPolicy gets chunks (docs/deploy.md, openpi clients); default: off")
+    ap.add_argument("--openpi-host", default="127.0.0.1", metavar="HOST",
+                    help="address of the openpi endpoint (default 127.0.0.1; 0.0.0.0 serves other machines)")
+    ap.add_argument("--openpi-api-key", default=os.environ.get("KF_OPENPI_API_KEY"), metavar="KEY",
+                    help="openpi clients must send this key (WebsocketClientPolicy(api_key=KEY); the header "
+                         "'Authorization: Api-Key KEY'); default: $KF_OPENPI_API_KEY; none: no key asked")
     return ap
 
 
@@ -200,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
                      zenoh_config=a.zenoh_config, low_latency=a.low_latency, busy_poll=a.busy_poll, replica=a.replica,
                      threads=a.threads, rerun=a.rerun, rerun_web_port=a.rerun_web_port,
                      max_message_bytes=a.max_message_bytes, max_queue_bytes=a.max_queue_bytes,
-                     shared_memory=a.shared_memory, admin_token=a.admin_token)
+                     shared_memory=a.shared_memory, admin_token=a.admin_token, openpi_port=a.openpi_port,
+                     openpi_host=a.openpi_host, openpi_api_key=a.openpi_api_key)
     stop, hup = threading.Event(), threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

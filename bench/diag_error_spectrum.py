@@ -1,0 +1,67 @@
+"""Where along the chunk and in which action dimensions does a policy's one-step sample miss? (a script)
+
+    python bench/diag_error_spectrum.py --data data/laptop.zarr --ckpt runs/a runs/b ... --out results/x.json
+
+For each checkpoint: held-out chunks of the demonstrations (the validation episodes of its own
+training split), one NFE-1 sample each from fixed noise, and the error (normalised action units):
+its mean square, its power per RFFT bin along tau (bin 0 is the chunk's mean, the last the Nyquist
+bin; summed over action dims, averaged over chunks) beside the demonstrations' own power per bin
+around their chunk mean, and the five action dimensions with the largest error. A sample whose error
+power in the high bins is far above the data's own is jagged where the demonstrations are smooth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from koopmanflow.policy.checkpoint import load_checkpoint
+from koopmanflow.policy.dataset import SequenceSampler, load_replay_buffers, split_episodes
+from koopmanflow.policy.normalizer import Normalizer
+from koopmanflow.policy.sampling import sample
+
+
+def spectrum(ckpt: str, data: str, n: int) -> dict:
+    model, cfg = load_checkpoint(ckpt)
+    model.fold_for_inference()
+    norm = Normalizer.from_dict(cfg["normalizer"])
+    seed = int((cfg.get("training") or {}).get("seed", 0))
+    buf = load_replay_buffers(data, list(cfg["obs_spec"]))
+    _, val = split_episodes(buf.n_episodes, 0.05, seed)
+    va = SequenceSampler(buf, val, model.cfg.n_obs_steps, model.cfg.horizon)
+    batch = va.get(np.random.default_rng(0).integers(0, len(va), min(n, len(va))))
+    obs = {k: norm.normalize(k, torch.from_numpy(v).float()) for k, v in batch.items() if k != "action"}
+    x1 = norm.normalize("action", torch.from_numpy(batch["action"]).float())
+    x0 = torch.randn(x1.shape, generator=torch.Generator().manual_seed(0))
+    err = sample(model, obs, x0, 1)["actions"] - x1
+    power = lambda x: torch.fft.rfft(x, dim=1).abs().pow(2).sum(-1).mean(0) / x.shape[1]  # noqa: E731
+    per_dim = err.pow(2).mean(dim=(0, 1))
+    top = torch.topk(per_dim, 5)
+    return {"method": model.cfg.method, "steps": (cfg.get("training") or {}).get("steps"),
+            "mse": round(float(err.pow(2).mean()), 6),
+            "error_power_per_bin": [round(float(v), 6) for v in power(err)],
+            "data_power_per_bin": [round(float(v), 6) for v in power(x1 - x1.mean(1, keepdim=True))],
+            "worst_dims": {int(i): round(float(v), 6) for v, i in zip(top.values, top.indices)}}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--ckpt", nargs="+", required=True)
+    ap.add_argument("--n", type=int, default=256)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    res = {"what": __doc__.split("\n")[0], "data": a.data, "chunks": a.n,
+           "checkpoints": {c: spectrum(c, a.data, a.n) for c in a.ckpt}}
+    Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
