@@ -19,12 +19,17 @@ Two processes on loopback, one Zenoh session each, the same transport settings f
   batching: 16 threads (one PolicyClient / querier each) for a fixed time, batching on vs off;
   rerun:    the act round trip to a replica that logs every chunk to Rerun (ServerTelemetry saving to
             a file in a temp dir) against the same requests to one that does not, in alternating
-            phases of 50 (rerun_overhead_ratio = p50 on / p50 off).
+            phases of 50 (rerun_overhead_ratio = p50 on / p50 off);
+  openpi:   the same requests as `act` to the same replica through kf-serve's openpi websocket endpoint
+            (server/openpi_ws.py, on a 127.0.0.1 port of the server process), from an openpi-style client
+            (websockets' sync client and openpi's msgpack-numpy format, as openpi-client's
+            WebsocketClientPolicy.infer does), in the same rounds: openpi_ws_p50_ms / openpi_ws_p99_ms
+            beside the Zenoh path's act_rtt_p50_ms / act_rtt_p99_ms.
 
     python bench/serving.py [--n 2000] [--low-latency] [--out results/bench_serving.json]
 
 Writes results/bench_serving.json (overhead_p50_ms, overhead_p99_ms, raw_zenoh_p50_ms,
-batching_speedup_16, rerun_overhead_ratio, and the details).
+batching_speedup_16, rerun_overhead_ratio, openpi_ws_p50_ms, openpi_ws_p99_ms, and the details).
 """
 
 from __future__ import annotations
@@ -137,8 +142,14 @@ def run_server(args) -> None:
                    PolicyServer(policy, session, ServerConfig(name="bench-rr", max_batch=16), telemetry=tel)]
     for srv in servers:
         srv.start()
+    openpi = None
+    if args.openpi_port:  # openpi clients of the batching replica, through its own worker
+        from koopmanflow.server.openpi_ws import OpenpiEndpoint
+        openpi = OpenpiEndpoint(servers[0], host="127.0.0.1", port=args.openpi_port).start()
     print(f"READY {md.num_params} {md.horizon} {len(reply)}", flush=True)
     stop.wait()
+    if openpi is not None:
+        openpi.stop()
     for srv in servers:
         srv.stop()
     if tel is not None:
@@ -205,12 +216,14 @@ def throughput(session, key: str, obs, seconds: float, threads: int = 16) -> tup
     return sum(counts) / elapsed, batches
 
 
-def start_server(args, ckpt, ep: str, tmp: Path, spin_only: bool = False):
+def start_server(args, ckpt, ep: str, tmp: Path, spin_only: bool = False, openpi_port: int | None = None):
     """The bench's server process; returns it and (num_params, horizon, reply_bytes) once it is ready."""
     cmd = [sys.executable, __file__, "--role", "server", "--ckpt", str(ckpt), "--listen", ep,
            "--threads", str(args.threads), "--rerun-dir", str(tmp)] + (["--low-latency"] if args.low_latency else [])
     if spin_only:
         cmd.append("--spin-only")
+    if openpi_port:
+        cmd += ["--openpi-port", str(openpi_port)]
     server = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     line = server.stdout.readline()
     if not line.startswith("READY"):
@@ -244,6 +257,37 @@ def raw_rtt_ms(querier, payload: bytes) -> float:
     for r in querier.get(payload=payload):
         r.ok.payload.to_bytes()
     return (time.perf_counter() - t) * 1e3
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class OpenpiWsClient:
+    """What openpi-client's WebsocketClientPolicy does on the wire (its package lives in another venv:
+    numpy<2): connect, read the metadata frame, then one packed observation out and one packed reply in
+    per request; a text frame is an error."""
+
+    def __init__(self, port: int):
+        from websockets.sync.client import connect
+
+        from koopmanflow.server.openpi_ws import packb, unpackb
+        self._packb, self._unpackb = packb, unpackb
+        # entered as a context manager (websockets >= 17 warns otherwise); closed by close()
+        self._ws = connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None, open_timeout=10).__enter__()
+        self.metadata = unpackb(self._ws.recv(10))
+
+    def infer(self, obs: dict) -> dict:
+        self._ws.send(self._packb(obs))
+        r = self._ws.recv(10)
+        if isinstance(r, str):
+            raise RuntimeError(f"openpi endpoint: {r}")
+        return self._unpackb(r)
+
+    def close(self) -> None:
+        self._ws.close()
 
 
 def measure_spin(args, ckpt, tmp: Path) -> dict:
@@ -287,7 +331,8 @@ def run_client(args) -> dict:
     ckpt = make_random_checkpoint(tmp / "small", obs_spec=obs_spec(), action_dim=A, config=args.config,
                                   name="bench", seed=0)
     ep = free_endpoint()
-    server, (num_params, horizon, reply_bytes) = start_server(args, ckpt, ep, tmp)
+    openpi_port = free_port()
+    server, (num_params, horizon, reply_bytes) = start_server(args, ckpt, ep, tmp, openpi_port=openpi_port)
     try:
         session = open_session(settings(args, False, ep))
         client = PolicyClient.connect("kf/bench-b16", session=session, timeout=10.0)
@@ -299,6 +344,9 @@ def run_client(args) -> dict:
         zclient = PolicyClient.connect("kf/bench-zero", session=session, timeout=10.0)
         rclient = PolicyClient.connect("kf/bench-rr", session=session, timeout=10.0)
         bclient = PolicyClient.connect("kf/bench-b16", session=session, timeout=10.0, busy_poll=True)
+        pclient = OpenpiWsClient(openpi_port)  # the same replica (bench-b16) through its openpi endpoint
+        openpi_obs = {"observation/state": obs["agent_pos"], "observation/point_cloud": obs["point_cloud"]}
+        openpi_rtt, openpi_overhead = [], []
         raw, rtt, infer, overhead, zero, rtt_rr = [], [], [], [], [], []
         raw_busy, busy = [], []
         for i in range(200):  # warm-up of every path
@@ -308,6 +356,7 @@ def run_client(args) -> dict:
             bclient.act(obs)
             zclient.act(obs)
             rclient.act(obs, step=i, recording=RERUN_RECORDING)
+            pclient.infer(openpi_obs)
         rr_step = 200
         rounds = 10
         per = max(1, args.n // rounds)
@@ -318,6 +367,11 @@ def run_client(args) -> dict:
                 rtt.append(ch.rtt_ms)
                 infer.append(ch.infer_ms)
                 overhead.append(ch.rtt_ms - ch.infer_ms)
+            for _ in range(per):  # the same requests to the same replica, openpi's way
+                t = time.perf_counter()
+                r = pclient.infer(openpi_obs)
+                openpi_rtt.append((time.perf_counter() - t) * 1e3)
+                openpi_overhead.append(openpi_rtt[-1] - r["server_timing"]["infer_ms"])
             for i in range(per):
                 ch = zclient.act(obs, step=i)
                 zero.append(ch.rtt_ms - ch.infer_ms)
@@ -349,6 +403,7 @@ def run_client(args) -> dict:
         zclient.close()
         rclient.close()
         bclient.close()
+        pclient.close()
         thr_on, b_on = throughput(session, "kf/bench-b16", obs, args.seconds)
         thr_off, b_off = throughput(session, "kf/bench-b1", obs, args.seconds)
         session.close()
@@ -373,6 +428,11 @@ def run_client(args) -> dict:
         "rerun_on_rtt_p50_ms": pct(rtt_rr, 50), "rerun_on_rtt_p99_ms": pct(rtt_rr, 99),
         "rerun_off_rtt_p50_ms": pct(rtt_off, 50), "rerun_off_rtt_p99_ms": pct(rtt_off, 99),
         "rerun_overhead_ratio": pct(rtt_rr, 50) / pct(rtt_off, 50),
+        "openpi_ws_p50_ms": pct(openpi_rtt, 50), "openpi_ws_p99_ms": pct(openpi_rtt, 99),
+        "openpi_ws_overhead_p50_ms": pct(openpi_overhead, 50), "openpi_ws_overhead_p99_ms": pct(openpi_overhead, 99),
+        "openpi_ws": {"what": "openpi websocket round trip (msgpack-numpy, server/openpi_ws.py) to the same replica "
+                              "as act_rtt_*; overhead = round trip - the server-reported inference time",
+                      "requests": len(openpi_rtt)},
         "rerun": {"mode": "save (a file in a temp dir)", "chunks_logged": rerun_info.get("logged"),
                   "dropped": rerun_info.get("dropped"), "errors": rerun_info.get("errors")},
         "setup": {"model_config": args.config, "num_params": num_params, "horizon": horizon, "action_dim": A,
@@ -414,6 +474,7 @@ def main(argv=None) -> int:
     ap.add_argument("--listen")
     ap.add_argument("--rerun-dir")
     ap.add_argument("--spin-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--openpi-port", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.role == "server":
         run_server(args)
@@ -425,7 +486,8 @@ def main(argv=None) -> int:
               "overhead_p99_ms", "overhead_p50_over_raw", "overhead_p50_over_raw_after_gap", "raw_zenoh_busy_poll_p50_ms",
               "overhead_busy_poll_p50_ms", "overhead_busy_poll_p99_ms", "raw_zenoh_spin_phase_p50_ms",
               "overhead_spin_p50_ms", "overhead_spin_p99_ms", "infer_p50_ms",
-              "batching_speedup_16", "rerun_off_rtt_p50_ms", "rerun_on_rtt_p50_ms", "rerun_overhead_ratio"):
+              "batching_speedup_16", "rerun_off_rtt_p50_ms", "rerun_on_rtt_p50_ms", "rerun_overhead_ratio",
+              "act_rtt_p50_ms", "act_rtt_p99_ms", "openpi_ws_p50_ms", "openpi_ws_p99_ms", "openpi_ws_overhead_p50_ms"):
         print(f"{k:34s} {res[k]:.3f}")
     print("targets:", {k: v["met"] for k, v in res["targets"].items()})
     print(f"wrote {args.out}")
