@@ -15,19 +15,16 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _proc import free_port, stop  # noqa: E402
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main() -> int:
@@ -83,11 +80,7 @@ def main() -> int:
             results["runs"][inst] = s
             print(f"   success {s.get('success_rate')} (at some step {s.get('ever_success_rate')})", flush=True)
     finally:
-        srv.send_signal(signal.SIGINT)
-        try:
-            srv.wait(30)
-        except subprocess.TimeoutExpired:
-            srv.kill()
+        stop(srv, 30, signal.SIGINT)
     results["success_rate"] = {k: v.get("success_rate") for k, v in results["runs"].items()}
     results["ever_success_rate"] = {k: v.get("ever_success_rate") for k, v in results["runs"].items()}
     tmp = out.with_suffix(".json.tmp")

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -37,6 +36,7 @@ import msgpack
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _proc import free_port, stop  # noqa: E402
 from wire_client import DTYPES, EXT_NDARRAY, WireClient, pack, unpack  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -206,12 +206,6 @@ def classify(replies: list) -> str:
 
 
 # ---------------------------------------------------------------- the run
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -284,11 +278,7 @@ def main() -> int:
             final = c.act(meta["replica"], base, valid_request(rng, meta, 1)["obs"], step=0) if alive else None
         wall = time.time() - t0
     finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc)
     crashes = 0 if alive else 1
     timeouts = counts.get("timeout", 0)
     not_coded = sum(v for k, v in counts.items() if k.startswith("bad:"))

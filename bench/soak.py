@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -30,12 +29,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+sys.path.insert(0, str(ROOT / "bench"))
+from _proc import free_port, stop  # noqa: E402
 
 
 def launch(args: list[str], ready: str) -> subprocess.Popen:
@@ -144,12 +139,7 @@ def main() -> int:
             c.close()
     finally:
         for p in procs.values():
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop(p, 20)
     r = np.asarray(rtts)
     res = {"what": __doc__.split("\n")[0], "command": " ".join(sys.argv), "clients": a.clients,
            "requests_per_client": a.requests, "requests": total, "answered": len(results), "lost": len(lost),

@@ -30,16 +30,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _proc import free_port, stop  # noqa: E402
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
                   "--disable-default-apps", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                   "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1"]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # ------------------------------------------------------------------------------ a minimal websocket (RFC 6455)
@@ -168,11 +166,7 @@ def screenshot(url: str, out: Path, wait: float, size=(1600, 1000), chromium: st
         out.write_bytes(png)
         dt.ws.close()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc, 10)
         shutil.rmtree(profile, ignore_errors=True)
 
 
@@ -205,11 +199,7 @@ def main(argv=None) -> int:
         screenshot(url, Path(a.out), a.wait)
         print(f"wrote {a.out} ({url})")
     finally:
-        server.send_signal(signal.SIGINT)
-        try:
-            server.wait(30)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop(server, 30, signal.SIGINT)
         print((tmp / "serve.log").read_text().strip())
     shutil.rmtree(tmp, ignore_errors=True)  # kept (logs) only when something failed
     return 0

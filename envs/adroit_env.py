@@ -39,7 +39,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-from koopmanflow.envs.camera import PointCloudCamera, prepare_model_for_offscreen  # noqa: E402
+from koopmanflow.envs.camera import PointCloudCamera  # noqa: E402
+from koopmanflow.envs.sim_env import CameraSimEnv  # noqa: E402
 from koopmanflow.envs.events import ContactEvents, body_subtree, geoms_of  # noqa: E402
 from koopmanflow.envs.teardown import close_at_exit  # noqa: E402
 
@@ -68,7 +69,7 @@ def _inner_env_class(task: str):
     return getattr(mod, cls)
 
 
-class AdroitEnv(gymnasium.Env):
+class AdroitEnv(CameraSimEnv, gymnasium.Env):
     """One Adroit task with the dict observation (see the module docstring).
 
     Args:
@@ -81,6 +82,7 @@ class AdroitEnv(gymnasium.Env):
         terminate_on_success: end the episode at the first successful step.
     """
 
+    render_camera = CAMERA
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
 
     def __init__(
@@ -169,27 +171,13 @@ class AdroitEnv(gymnasium.Env):
         self._t += 1
         success = bool(sim_info.get("success", False))
         info: dict[str, Any] = {"success": success, "events": self._events.update(self.sim.data)}
-        terminated = success and self.terminate_on_success
-        truncated = (not terminated) and self._t >= self.max_episode_steps
-        self._needs_reset = terminated or truncated
+        terminated, truncated = self._end_of_step(success)
         return self._obs(), float(reward), terminated, truncated, info
 
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        if self._frame is None:
-            prepare_model_for_offscreen(self.sim.model, 240, 320)
-            self._frame = mujoco.Renderer(self.sim.model, 240, 320)
-        self._frame.update_scene(self.sim.data, camera=CAMERA)
-        return self._frame.render().copy()
+    def _sim_model_data(self):
+        return self.sim.model, self.sim.data
 
-    def close(self) -> None:
-        if getattr(self, "_camera", None) is not None:
-            self._camera.close()
-            self._camera = None
-        if getattr(self, "_frame", None) is not None:
-            self._frame.close()
-            self._frame = None
+    def _close_sim(self) -> None:
         if getattr(self, "sim", None) is not None:
             self.sim.close()
             self.sim = None

@@ -38,7 +38,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-from koopmanflow.envs.camera import PointCloudCamera, prepare_model_for_offscreen  # noqa: E402
+from koopmanflow.envs.camera import PointCloudCamera  # noqa: E402
+from koopmanflow.envs.sim_env import CameraSimEnv  # noqa: E402
 from koopmanflow.envs.events import ContactEvents, body_subtree, geoms_of  # noqa: E402
 from koopmanflow.envs.teardown import close_at_exit  # noqa: E402
 from koopmanflow.envs.registry import METAWORLD_TASKS  # noqa: E402
@@ -124,7 +125,7 @@ def look_at_quat(pos, target) -> np.ndarray:
     return quat
 
 
-class MetaWorldEnv(gymnasium.Env):
+class MetaWorldEnv(CameraSimEnv, gymnasium.Env):
     """One MetaWorld v3 task with the dict observation (see the module docstring).
 
     Args:
@@ -137,6 +138,7 @@ class MetaWorldEnv(gymnasium.Env):
         terminate_on_success: end the episode at the first successful step.
     """
 
+    render_camera = CAMERA
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
 
     def __init__(
@@ -261,27 +263,13 @@ class MetaWorldEnv(gymnasium.Env):
         info: dict[str, Any] = {k: float(v) for k, v in mw_info.items() if k != "success"}
         info["success"] = success
         info["events"] = self._events.update(self._mw.data)
-        terminated = success and self.terminate_on_success
-        truncated = (not terminated) and self._t >= self.max_episode_steps
-        self._needs_reset = terminated or truncated
+        terminated, truncated = self._end_of_step(success)
         return self._obs(), float(reward), terminated, truncated, info
 
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        if self._frame is None:
-            prepare_model_for_offscreen(self._mw.model, 240, 320)
-            self._frame = mujoco.Renderer(self._mw.model, 240, 320)
-        self._frame.update_scene(self._mw.data, camera=CAMERA)
-        return self._frame.render().copy()
+    def _sim_model_data(self):
+        return self._mw.model, self._mw.data
 
-    def close(self) -> None:
-        if getattr(self, "_camera", None) is not None:
-            self._camera.close()
-            self._camera = None
-        if getattr(self, "_frame", None) is not None:
-            self._frame.close()
-            self._frame = None
+    def _close_sim(self) -> None:
         if getattr(self, "_mw", None) is not None:
             self._mw.close()
             self._mw = None
