@@ -19,6 +19,7 @@ import zenoh
 from koopmanflow.protocol import (ProtocolError, ReloadReply, ReloadRequest, TransportSettings, encode,
                                   parse_policy_key, unpackb)
 from koopmanflow.protocol.messages import ErrorReply
+from koopmanflow.protocol.transport import DEFAULT_ENDPOINT, add_transport_args
 
 from .chunk import PolicyError
 from koopmanflow.protocol.session import open_session
@@ -54,19 +55,17 @@ def reload_replica(session: zenoh.Session, keys, replica: str, token: str, ckpt:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="kf-reload", description=__doc__.split("\n")[0])
-    ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                    help="the server's (or router's) endpoint; default tcp/127.0.0.1:7447")
-    ap.add_argument("--mode", choices=["peer", "client"], default="peer")
+    add_transport_args(ap, connect=True, mode=True)
     ap.add_argument("--key", required=True, help="<prefix>/<policy>, e.g. kf/dexart-bucket")
     ap.add_argument("--replica", default=None, help="only this replica (default: every live one, in turn)")
     ap.add_argument("--token", required=True, help="the servers' --admin-token")
     ap.add_argument("--ckpt", default=None, help="checkpoint directory on the server (default: its own --ckpt again)")
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for each replica's load")
-    ap.add_argument("--zenoh-config", default=None, metavar="FILE")
     a = ap.parse_args(argv)
     keys, pinned = parse_policy_key(a.key)
-    settings = TransportSettings(mode=a.mode, connect=a.connect or ["tcp/127.0.0.1:7447"], listen=[],
-                                 config_file=a.zenoh_config)
+    settings = TransportSettings(mode=a.mode, connect=a.connect or [DEFAULT_ENDPOINT], listen=[],
+                                 config_file=a.zenoh_config, low_latency=a.low_latency,
+                                 shared_memory=a.shared_memory)
     try:
         session = open_session(settings)
     except RuntimeError as e:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from koopmanflow import KoopmanflowError
+
 from dataclasses import dataclass
 from typing import Mapping, Protocol
 
@@ -56,7 +58,7 @@ class PolicyTimeout(Exception):
     """No live replica answered in time (after retries and failover)."""
 
 
-class HandshakeError(Exception):
+class HandshakeError(KoopmanflowError):
     """The server could not be found, speaks another protocol version, or serves an incompatible spec."""
 
 

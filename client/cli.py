@@ -16,12 +16,14 @@ import sys
 from dataclasses import dataclass, field
 
 from koopmanflow.protocol import TransportSettings
+from koopmanflow.protocol.transport import DEFAULT_ENDPOINT, add_transport_args
+from koopmanflow.rerun_io import DEFAULT_WEB_PORT
 
 from .chunk import HandshakeError, PolicyError, PolicyTimeout
 from .runner import make_env
 from .obs_stack import SpecMismatch
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_CONNECT = DEFAULT_ENDPOINT
 
 
 @dataclass
@@ -52,7 +54,7 @@ class ClientArgs:
     progress: bool = True
     image: bool = False  # ask the env for camera images too (logged to Rerun; a policy may ignore them)
     rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (koopmanflow/rerun_io.py)
-    rerun_web_port: int = 9090
+    rerun_web_port: int = DEFAULT_WEB_PORT
 
     def __post_init__(self):
         if self.episodes < 1:
@@ -125,11 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
                                  "policy (kf-serve) over Zenoh and print success rate, lengths and latencies.")
     ap.add_argument("--env", required=True, help="env id from koopmanflow.envs, e.g. dexart-bucket, metaworld-reach")
     ap.add_argument("--episodes", type=int, default=1)
-    ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                    help=f"Zenoh endpoint of a server (peer mode) or router (client mode); repeatable "
-                         f"(default {DEFAULT_CONNECT})")
-    ap.add_argument("--mode", choices=["peer", "client"], default="peer",
-                    help="peer: talk to kf-serve directly; client: through a Zenoh router (kf-router)")
+    add_transport_args(ap, connect=True, mode=True)
     ap.add_argument("--key", default=None, help="'<prefix>/<policy>' or '<prefix>/<policy>/act/<replica>' "
                                                 "(default: the one policy served under --prefix)")
     ap.add_argument("--prefix", default="kf")
@@ -143,9 +141,6 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--prefetch", type=int, default=0, help="ask for the next chunk this many steps early")
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--connect-timeout", type=float, default=10.0)
-    ap.add_argument("--zenoh-config", default=None, metavar="FILE")
-    ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
-    ap.add_argument("--shared-memory", action="store_true", help="Zenoh shared memory with a same-host server (off by default)")
     ap.add_argument("--busy-poll", action="store_true",
                     help="poll for each reply instead of sleeping until it arrives: lower latency, at the cost of a "
                          "CPU core kept busy while a chunk is in flight")
@@ -155,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rerun", default="off", metavar="MODE",
                     help="log camera, point cloud, state, actions, events to Rerun, in the recording the server "
                          "logs this session's chunks into: off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd")
-    ap.add_argument("--rerun-web-port", type=int, default=9090, help="web viewer port of --rerun serve")
+    ap.add_argument("--rerun-web-port", type=int, default=DEFAULT_WEB_PORT, help="web viewer port of --rerun serve")
     ap.add_argument("--image", action="store_true", help="ask the env for 84x84 camera images as well (for "
                     "policies that take them, and for the Rerun camera view)")
     return ap

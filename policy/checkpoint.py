@@ -9,6 +9,8 @@ inside the run directory, in safetensors + JSON too.
 
 from __future__ import annotations
 
+from koopmanflow import KoopmanflowError
+
 import hashlib
 import json
 import os
@@ -30,7 +32,7 @@ FORMAT_VERSION = 1
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(KoopmanflowError, RuntimeError):
     """A checkpoint is missing, corrupt, truncated or does not match the code."""
 
 

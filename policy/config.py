@@ -10,6 +10,8 @@ Where the paper is silent the value is ours (marked "ours" below; docs/model.md 
 
 from __future__ import annotations
 
+from koopmanflow import KoopmanflowError
+
 import dataclasses
 from dataclasses import dataclass, field, fields, asdict
 from typing import Any, Literal
@@ -18,7 +20,7 @@ Method = Literal["koopmanflow", "fm", "cfm", "mlp_readout"]
 METHODS: tuple[str, ...] = ("koopmanflow", "fm", "cfm", "mlp_readout")
 
 
-class ConfigError(ValueError):
+class ConfigError(KoopmanflowError, ValueError):
     """A config value is out of range or names something unknown."""
 
 

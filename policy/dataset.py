@@ -11,6 +11,8 @@ padding by repetition, as Diffusion Policy does). The policy executes chunk[0 : 
 
 from __future__ import annotations
 
+from koopmanflow import KoopmanflowError
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +22,7 @@ import numpy as np
 OBS_KEYS = {"state": "agent_pos", "point_cloud": "point_cloud", "img": "image", "lang": "lang"}
 
 
-class DatasetError(ValueError):
+class DatasetError(KoopmanflowError, ValueError):
     pass
 
 

@@ -10,6 +10,28 @@ import json
 from dataclasses import dataclass, field
 
 MODES = ("peer", "client", "router")
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""where kf-serve and kf-router listen and kf-client, kf-reload connect unless told otherwise."""
+
+
+def add_transport_args(ap, *, listen: bool = False, connect: bool = False, mode: bool = False,
+                       connect_help: str | None = None) -> None:
+    """The Zenoh flags of the commands, declared once: --listen / --connect / --mode where the command
+    has them, --zenoh-config, --low-latency and --shared-memory everywhere."""
+    if listen:
+        ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help=f"repeatable; default {DEFAULT_ENDPOINT} (tcp/0.0.0.0:7447 serves other machines)")
+    if connect:
+        ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help=connect_help or f"the server's or router's endpoint, repeatable; default {DEFAULT_ENDPOINT}")
+    if mode:
+        ap.add_argument("--mode", choices=["peer", "client"], default="peer",
+                        help="peer: direct to the --connect endpoint; client: through a Zenoh router there")
+    ap.add_argument("--zenoh-config", default=None, metavar="FILE",
+                    help="Zenoh JSON5 config, loaded first (TLS, user/password: docs/deploy.md)")
+    ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
+    ap.add_argument("--shared-memory", action="store_true",
+                    help="Zenoh shared memory with same-host peers (off by default: each such session maps 16 MiB)")
 
 
 @dataclass

@@ -34,6 +34,7 @@ from .stats import ServerStats
 from koopmanflow.protocol.validate import validate_obs
 
 log = logging.getLogger("koopmanflow.server")
+DEFAULT_MAX_BATCH = 16  # requests per forward pass (kf-serve --max-batch)
 _STOP = object()
 
 
@@ -57,7 +58,7 @@ class ServerConfig:
     prefix: str = "kf"
     name: str | None = None
     replica: str | None = None
-    max_batch: int = 16
+    max_batch: int = DEFAULT_MAX_BATCH
     max_queue: int = 256
     max_queue_bytes: int = 64 * 1024 * 1024
     limits: Limits | None = None

@@ -13,8 +13,9 @@ import sys
 import threading
 
 from koopmanflow.protocol import TransportSettings
+from koopmanflow.protocol.transport import DEFAULT_ENDPOINT, add_transport_args
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN = DEFAULT_ENDPOINT
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # the most a router reassembles of one message (Zenoh's own: 1 GiB)
 
 
@@ -41,11 +42,7 @@ def run_router(listen: list[str] | None, stop: threading.Event, config_file: str
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kf-router", description="A Zenoh router for kf-serve / kf-client in "
                                  "client mode.")
-    ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                    help=f"repeatable; default {DEFAULT_LISTEN}")
-    ap.add_argument("--zenoh-config", default=None, metavar="FILE")
-    ap.add_argument("--low-latency", action="store_true")
-    ap.add_argument("--shared-memory", action="store_true", help="Zenoh shared memory with same-host sessions (off by default)")
+    add_transport_args(ap, listen=True)
     ap.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES, metavar="N",
                     help="largest message routed (default 64 MiB); larger ones are dropped")
     return ap

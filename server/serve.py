@@ -24,9 +24,13 @@ import sys
 import threading
 from dataclasses import dataclass, field
 
+from koopmanflow import KoopmanflowError
 from koopmanflow.protocol import TransportSettings
+from koopmanflow.protocol.transport import DEFAULT_ENDPOINT, add_transport_args
+from koopmanflow.rerun_io import DEFAULT_WEB_PORT
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN = DEFAULT_ENDPOINT
+from .policy_server import DEFAULT_MAX_BATCH  # noqa: E402
 
 
 @dataclass
@@ -41,7 +45,7 @@ class ServeArgs:
     mode: str = "peer"
     device: str = "cpu"
     nfe: int | None = None
-    max_batch: int = 16
+    max_batch: int = DEFAULT_MAX_BATCH
     max_queue: int = 256
     zenoh_config: str | None = None
     low_latency: bool = False
@@ -49,7 +53,7 @@ class ServeArgs:
     replica: str | None = None
     threads: int | None = None
     rerun: str = "off"  # off | spawn | serve[:PORT] | connect[:URL] | save:PATH.rrd (koopmanflow/rerun_io.py)
-    rerun_web_port: int = 9090
+    rerun_web_port: int = DEFAULT_WEB_PORT
     max_message_bytes: int | None = None  # None: from the policy's spec (protocol.policy.request_limit)
     max_queue_bytes: int = 64 * 1024 * 1024
     shared_memory: bool = False
@@ -174,28 +178,20 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--ckpt", required=True, metavar="DIR", help="checkpoint directory (kf-train output)")
     ap.add_argument("--name", default=None, help="policy key chunk (default: the checkpoint's name)")
     ap.add_argument("--prefix", default="kf")
-    ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                    help=f"repeatable; default {DEFAULT_LISTEN} in peer mode (use tcp/0.0.0.0:7447 to serve "
-                         "other machines)")
-    ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                    help="a router (client mode) or another peer; repeatable")
-    ap.add_argument("--mode", choices=["peer", "client"], default="peer")
+    add_transport_args(ap, listen=True, connect=True, mode=True,
+                       connect_help="a router (client mode) or another peer; repeatable")
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     ap.add_argument("--nfe", type=int, default=None, help="default function evaluations per chunk")
-    ap.add_argument("--max-batch", type=int, default=16, help="most queued requests run in one forward pass")
+    ap.add_argument("--max-batch", type=int, default=DEFAULT_MAX_BATCH, help="most queued requests run in one forward pass")
     ap.add_argument("--max-queue", type=int, default=256, help="queued requests beyond which it answers overloaded")
     ap.add_argument("--max-message-bytes", type=int, default=None, metavar="N",
                     help="largest act request taken (default: twice the policy's observation bytes + 64 KiB); "
                          "Zenoh drops anything over twice this before holding it")
     ap.add_argument("--max-queue-bytes", type=int, default=64 * 1024 * 1024, metavar="N",
                     help="queued request bytes beyond which it answers overloaded (default 64 MiB)")
-    ap.add_argument("--shared-memory", action="store_true",
-                    help="Zenoh shared memory with same-host clients (off by default: each such session maps 16 MiB)")
     ap.add_argument("--admin-token", default=os.environ.get("KF_ADMIN_TOKEN"), metavar="TOKEN",
                     help="accept reload requests carrying this token on <prefix>/<policy>/admin/<replica> "
                          "(default: $KF_ADMIN_TOKEN; none: no admin key). SIGHUP reloads --ckpt either way")
-    ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config, loaded first")
-    ap.add_argument("--low-latency", action="store_true", help="Zenoh LowLatency transport (set it on both sides)")
     ap.add_argument("--busy-poll", action="store_true",
                     help="the worker polls for requests instead of sleeping on its queue: lower latency, one core "
                          "kept busy even when idle (pair with kf-client --busy-poll; for servers with cores to spare)")
@@ -205,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="log every chunk's v_inv / v_var energies to Rerun, one recording per client: off | spawn | "
                          "serve[:PORT] (gRPC proxy + web viewer on 127.0.0.1) | connect[:URL] | save:PATH.rrd "
                          "(one file per recording: PATH.<recording>.rrd)")
-    ap.add_argument("--rerun-web-port", type=int, default=9090, help="web viewer port of --rerun serve")
+    ap.add_argument("--rerun-web-port", type=int, default=DEFAULT_WEB_PORT, help="web viewer port of --rerun serve")
     ap.add_argument("--openpi-port", type=int, default=None, metavar="PORT",
                     help="also serve openpi's websocket protocol on this port, so an unmodified openpi-client "
                          "WebsocketClientPolicy gets chunks (docs/deploy.md, openpi clients); default: off")
@@ -234,9 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGHUP, lambda *_: hup.set())
     try:
         serve(args, stop, reload=hup)
-    except Exception as e:  # CheckpointError, bad flags, port in use: one clear line, no traceback
-        if type(e).__name__ not in ("CheckpointError", "ValueError", "RuntimeError", "FileNotFoundError"):
-            raise
+    except (KoopmanflowError, ValueError, RuntimeError, OSError) as e:  # a bad checkpoint or flag, a port in use
         print(f"kf-serve: error: {e}", file=sys.stderr)
         return 2
     return 0
