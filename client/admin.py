@@ -29,9 +29,9 @@ def live_replicas(session: zenoh.Session, keys, timeout: float = 2.0) -> list[st
     out = []
     for r in session.liveliness().get(keys.alive_any, timeout=timeout):
         if r.ok is not None:
-            rid = keys.replica_of(str(r.ok.key_expr))
-            if rid:
-                out.append(rid)
+            replica = keys.replica_of(str(r.ok.key_expr))
+            if replica:
+                out.append(replica)
     return sorted(set(out))
 
 
@@ -77,13 +77,13 @@ def main(argv: list[str] | None = None) -> int:
         if not replicas:
             print(f"kf-reload: no live replica of {keys.base}", file=sys.stderr)
             return 2
-        for rid in replicas:
+        for replica in replicas:
             try:
-                rep = reload_replica(session, keys, rid, a.token, a.ckpt, a.timeout)
-                print(f"kf-reload: {keys.base} replica {rid}: {rep.previous} -> {rep.checkpoint} ({rep.load_s:.1f} s)")
+                rep = reload_replica(session, keys, replica, a.token, a.ckpt, a.timeout)
+                print(f"kf-reload: {keys.base} replica {replica}: {rep.previous} -> {rep.checkpoint} ({rep.load_s:.1f} s)")
             except PolicyError as e:
                 failed += 1
-                print(f"kf-reload: {keys.base} replica {rid}: {e}", file=sys.stderr)
+                print(f"kf-reload: {keys.base} replica {replica}: {e}", file=sys.stderr)
     finally:
         session.close()
     return 1 if failed else 0

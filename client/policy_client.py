@@ -148,14 +148,14 @@ class PolicyClient:
 
     # ------------------------------------------------------------------ replicas
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        rid = self.keys.replica_of(str(sample.key_expr))
-        if rid is None:
+        replica = self.keys.replica_of(str(sample.key_expr))
+        if replica is None:
             return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self._live.add(rid)
+                self._live.add(replica)
             else:
-                self._live.discard(rid)
+                self._live.discard(replica)
             self._lock.notify_all()
 
     def live_replicas(self) -> list[str]:
@@ -223,9 +223,9 @@ class PolicyClient:
         retries, PolicyError when the server refuses the request (bad_shape, non_finite, ...).
         """
         with self._lock:
-            rid = next(self._ids)
+            request_id = next(self._ids)
             self.counters["requests"] += 1
-        payload = encode(ActRequest(id=rid, obs=dict(obs), episode=episode, step=step, nfe=nfe, seed=seed,
+        payload = encode(ActRequest(id=request_id, obs=dict(obs), episode=episode, step=step, nfe=nfe, seed=seed,
                                     recording=recording, rec_step=rec_step))
         if len(payload) > self.meta.max_message_bytes:  # the server's Zenoh would drop it unanswered
             raise PolicyError(TOO_LARGE, f"the request is {len(payload)} bytes, {self.keys.base} takes at most "
@@ -264,7 +264,7 @@ class PolicyClient:
                         last = f"replica {replica}: {r.err.payload.to_string()}"
             rtt = (time.perf_counter() - t0) * 1e3
             if isinstance(result, ActReply):
-                return self._chunk(result, rid, step, rtt, attempt + 1, failovers)
+                return self._chunk(result, request_id, step, rtt, attempt + 1, failovers)
             if isinstance(result, ErrorReply):
                 if result.code != OVERLOADED:
                     raise PolicyError(result.code, result.message, result.replica)
@@ -274,7 +274,7 @@ class PolicyClient:
             with self._lock:
                 self.counters["timeouts"] += 1
             avoid.add(replica)
-        raise PolicyTimeout(f"request {rid} to {self.keys.base} failed after {1 + self.retries} attempt(s) "
+        raise PolicyTimeout(f"request {request_id} to {self.keys.base} failed after {1 + self.retries} attempt(s) "
                             f"of {self.timeout:.2f} s: {last}")
 
     def _first_reply(self, replies) -> "zenoh.Reply | None":
@@ -298,9 +298,9 @@ class PolicyClient:
                 return None
             os.sched_yield()  # let the thread that delivers the reply run, without going to sleep
 
-    def _chunk(self, rep: ActReply, rid: int, step: int, rtt: float, attempts: int, failovers: int) -> Chunk:
-        if rep.id != rid:
-            raise PolicyError("internal", f"reply for request {rep.id!r} arrived for request {rid}", rep.replica)
+    def _chunk(self, rep: ActReply, request_id: int, step: int, rtt: float, attempts: int, failovers: int) -> Chunk:
+        if rep.id != request_id:
+            raise PolicyError("internal", f"reply for request {rep.id!r} arrived for request {request_id}", rep.replica)
         p = self.meta.policy
         if rep.actions.shape != (p.horizon, p.action_dim):
             raise PolicyError("internal", f"chunk of shape {rep.actions.shape}, the meta promised "

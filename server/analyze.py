@@ -104,8 +104,8 @@ def _add_chunk(ent: Entity, chunk) -> None:
     ids = rb.column("rerun.controls.RowId").to_pylist()
     steps = rb.column("step").to_pylist() if "step" in cols else [None] * len(ids)
     comps = {n: rb.column(n).to_pylist() for n in cols if n not in _SKIP_COLUMNS}
-    for i, rid in enumerate(ids):
-        ent.rows.append((bytes(rid), steps[i], {n: _value(v[i]) for n, v in comps.items()}))
+    for i, row_id in enumerate(ids):
+        ent.rows.append((bytes(row_id), steps[i], {n: _value(v[i]) for n, v in comps.items()}))
 
 
 def _value(v):
@@ -198,12 +198,12 @@ def recording_alpha(rec: Recording) -> float | None:
         return None
 
 
-def episodes_of(rid: str, rec: Recording, alpha: float, window: int = 2) -> list[Episode]:
+def episodes_of(rec_id: str, rec: Recording, alpha: float, window: int = 2) -> list[Episode]:
     """Split one recording into episodes (at ``episode/start``) and line up the per-step series."""
     missing = [e for e in ("energy/v_inv", "energy/v_var", "action/executed") if e not in rec]
     if missing:
         side = "kf-serve" if "action/executed" in rec else "kf-client"
-        raise ValueError(f"recording {rid} has no {', '.join(missing)}: pass the {side} --rerun save file of the "
+        raise ValueError(f"recording {rec_id} has no {', '.join(missing)}: pass the {side} --rerun save file of the "
                          "same session too (both sides write the same recording id)")
     inv, var = rec["energy/v_inv"].latest("scalars"), rec["energy/v_var"].latest("scalars")
     act = rec["action/executed"].latest("scalars")
@@ -217,7 +217,7 @@ def episodes_of(rid: str, rec: Recording, alpha: float, window: int = 2) -> list
             continue
         actions = np.stack([act[s] for s in steps])
         evs = sorted(s for s in ev if a <= s < b)
-        out.append(Episode(recording=rid, index=i, steps=steps,
+        out.append(Episode(recording=rec_id, index=i, steps=steps,
                            e_inv=np.array([inv[s][0] for s in steps]), e_var=np.array([var[s][0] for s in steps]),
                            e_naive=naive_highpass_energy(actions, alpha),
                            indicator=event_indicator(steps, evs, window), events=evs,
@@ -247,17 +247,17 @@ def analyze(paths, *, alpha: float | None = None, window: int = 2) -> tuple[dict
     if not recs:
         raise ValueError(f"no recordings in {', '.join(map(str, paths))}")
     per, all_eps, alphas, skipped = {}, [], {}, {}
-    for rid, rec in recs.items():
+    for rec_id, rec in recs.items():
         if "energy/v_inv" not in rec and "action/executed" not in rec:
             continue  # not a koopmanflow recording
         a = alpha if alpha is not None else (recording_alpha(rec) or DEFAULT_ALPHA)
         try:
-            eps = episodes_of(rid, rec, a, window)
+            eps = episodes_of(rec_id, rec, a, window)
         except ValueError as e:  # one side of this session only (e.g. server.*.rrd of other sessions)
-            skipped[rid] = str(e)
+            skipped[rec_id] = str(e)
             continue
-        alphas[rid] = a
-        per[rid] = {"alpha": a, **_numbers(eps)}
+        alphas[rec_id] = a
+        per[rec_id] = {"alpha": a, **_numbers(eps)}
         all_eps += eps
     if not per:
         if skipped:
@@ -281,10 +281,10 @@ def plot(eps: list[Episode], path: str | Path, recording: str | None = None, tit
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rid = recording or (eps[0].recording if eps else None)
-    sel = [e for e in eps if e.recording == rid]
+    rec_id = recording or (eps[0].recording if eps else None)
+    sel = [e for e in eps if e.recording == rec_id]
     if not sel:
-        raise ValueError(f"no episodes of recording {rid!r} to plot")
+        raise ValueError(f"no episodes of recording {rec_id!r} to plot")
     fig, axes = plt.subplots(3, 1, figsize=(10, 6.5), sharex=True)
     rows = (("e_inv", "v_inv energy", "tab:blue"), ("e_var", "v_var energy", "tab:red"),
             ("e_naive", "naive high-pass energy", "tab:gray"))
@@ -297,7 +297,7 @@ def plot(eps: list[Episode], path: str | Path, recording: str | None = None, tit
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("control step (recording timeline; dashed: env events, green: episode starts)")
-    fig.suptitle(title or f"recording {rid}")
+    fig.suptitle(title or f"recording {rec_id}")
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -330,8 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"kf-analyze: {res['steps']} steps, {res['episodes']} episode(s), {res['events']} event(s) in "
           f"{len(res['recordings'])} recording(s): Event/Away v_inv {_fmt(res['event_away_ratio_v_inv'])}x, "
           f"corr v_var {_fmt(res['corr_v_var'])} vs naive high-pass {_fmt(res['corr_naive_highpass'])}")
-    for rid in res.get("skipped_recordings", {}):
-        print(f"kf-analyze: left out recording {rid}: only one side of it was given", file=sys.stderr)
+    for rec_id in res.get("skipped_recordings", {}):
+        print(f"kf-analyze: left out recording {rec_id}: only one side of it was given", file=sys.stderr)
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(res, indent=2) + "\n")
