@@ -18,6 +18,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -146,20 +147,32 @@ def _data_str(data) -> str:
     return str(data) if isinstance(data, (str, Path)) else " ".join(str(d) for d in data)
 
 
-def train(data: str | Path | list, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
-          seed: int | None = None, device: str = "cpu", overrides: list[str] | None = None, name: str | None = None,
-          obs_keys: list[str] | None = None, progress: bool = True, keep_every: int = 0) -> dict[str, Any]:
-    """Train (or resume) a run; returns the summary written to ``losses.json``."""
-    p = apply_overrides(get_preset(config), overrides or [])
-    tc, mc = p.train, p.model
-    if steps is not None:
-        tc.steps = steps
-    if batch_size is not None:
-        tc.batch_size = batch_size
-    if seed is not None:
-        tc.seed = seed
-    tc.validate()
+@dataclass
+class _Data:
+    """The demonstrations of a run: the buffer, its train / validation split, samplers, normaliser."""
+    buf: Any
+    obs_spec: dict
+    train_eps: np.ndarray
+    val_eps: np.ndarray
+    train_sampler: SequenceSampler
+    val_sampler: SequenceSampler
+    norm: Normalizer
 
+
+def _preset(config: str, overrides, steps, batch_size, seed) -> Preset:
+    p = apply_overrides(get_preset(config), overrides or [])
+    if steps is not None:
+        p.train.steps = steps
+    if batch_size is not None:
+        p.train.batch_size = batch_size
+    if seed is not None:
+        p.train.seed = seed
+    p.train.validate()
+    return p
+
+
+def _distributed(device: str) -> tuple[int, int, str]:
+    """(world size, rank, device) under torchrun (WORLD_SIZE / RANK set), else (1, 0, device)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     if world > 1:
@@ -167,39 +180,66 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         dist.init_process_group("gloo" if device == "cpu" else "nccl")
         if device.startswith("cuda"):
             device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    return world, rank, device
+
+
+def _load_data(data, obs_keys, p: Preset) -> _Data:
+    tc, mc = p.train, p.model
+    buf = load_replay_buffers(data, obs_keys)
+    train_eps, val_eps = split_episodes(buf.n_episodes, tc.val_fraction, tc.seed)
+    train_sampler = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
+    val_sampler = SequenceSampler(buf, val_eps if len(val_eps) else train_eps, mc.n_obs_steps, mc.horizon)
+    rows = np.concatenate([np.arange(*buf.episode_bounds(int(e))) for e in train_eps])
+    fit = {k: (a[rows] if k != "point_cloud" else a[rows[:: max(1, len(rows) // 2000)]]) for k, a in buf.data.items()}
+    return _Data(buf, buf.obs_spec(), train_eps, val_eps, train_sampler, val_sampler, Normalizer.fit(fit))
+
+
+def _resume(out: Path, model, ema: EMA, opt, run_cfg: dict, history: dict, norm: Normalizer):
+    """(first step, history, normaliser) of the run in ``out``: (0, as given) when it holds none."""
+    if not (out / "train_state").exists():
+        return 0, history, norm
+    saved = read_train_meta(out).get("run", {})
+    if {k: saved.get(k) for k in ("model", "obs_spec")} != {k: run_cfg[k] for k in ("model", "obs_spec")}:
+        raise CheckpointError(f"{out} holds a run with another model config or observation spec; "
+                              "use a new --out or delete it to start over")
+    meta = load_train_state(out, model, ema.model, opt)
+    ema.step = int(meta["ema_step"])
+    if (out / "losses.json").exists():
+        history = json.loads((out / "losses.json").read_text())
+    return int(meta["step"]), history, Normalizer.from_dict(meta["normalizer"])  # the run's own normaliser
+
+
+def _freeze_masks(model, alpha_warn: bool) -> None:
+    """End of the frequency mask's warm-up: freeze every HKFFN filter (warn when a mask keeps every bin)."""
+    for m in model.modules():
+        if hasattr(m, "freeze") and hasattr(m, "frozen"):
+            m.freeze()
+            if alpha_warn and bool(m.mask.all()):
+                print(f"kf-train: warning: the frequency mask keeps every bin ({m.mask.numel()} of "
+                      f"{m.mask.numel()}) at alpha={m.alpha}: X_var = 0, so the variant branch is idle "
+                      "(v_var is constant); lower model.alpha or use a longer horizon", file=sys.stderr)
+
+
+def train(data: str | Path | list, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
+          seed: int | None = None, device: str = "cpu", overrides: list[str] | None = None, name: str | None = None,
+          obs_keys: list[str] | None = None, progress: bool = True, keep_every: int = 0) -> dict[str, Any]:
+    """Train (or resume) a run; returns the summary written to ``losses.json``."""
+    p = _preset(config, overrides, steps, batch_size, seed)
+    tc, mc = p.train, p.model
+    world, rank, device = _distributed(device)
     torch.set_num_threads(max(1, tc.num_threads // world))
     torch.manual_seed(tc.seed)
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    buf = load_replay_buffers(data, obs_keys)
-    obs_spec = buf.obs_spec()
-    train_eps, val_eps = split_episodes(buf.n_episodes, tc.val_fraction, tc.seed)
-    tr = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
-    va = SequenceSampler(buf, val_eps if len(val_eps) else train_eps, mc.n_obs_steps, mc.horizon)
-    fit_rows = np.concatenate([np.arange(*buf.episode_bounds(int(e))) for e in train_eps])
-    fit = {k: (a[fit_rows] if k != "point_cloud" else a[fit_rows[:: max(1, len(fit_rows) // 2000)]]) for k, a in buf.data.items()}
-    norm = Normalizer.fit(fit)
-
-    model = KoopmanFlowNet(mc, obs_spec, buf.action_dim).to(device).train()
+    d = _load_data(data, obs_keys, p)
+    model = KoopmanFlowNet(mc, d.obs_spec, d.buf.action_dim).to(device).train()
     ema = EMA(model, tc.ema_max_decay, tc.ema_power)
     model.set_training_shortcuts(tc.shortcuts)
     opt = make_optimizer(model, tc)
     run_cfg = {"config": config, "model": to_dict(mc), "train": to_dict(tc), "default_nfe": p.default_nfe,
-               "data": _data_str(data), "obs_spec": obs_spec, "world_size": world}
-    history: dict[str, Any] = {"run": run_cfg, "train": [], "val": []}
-    start = 0
-    if (out / "train_state").exists():
-        saved = read_train_meta(out).get("run", {})
-        same = {k: saved.get(k) for k in ("model", "obs_spec")} == {k: run_cfg[k] for k in ("model", "obs_spec")}
-        if not same:
-            raise CheckpointError(f"{out} holds a run with another model config or observation spec; "
-                                  "use a new --out or delete it to start over")
-        meta = load_train_state(out, model, ema.model, opt)
-        start, ema.step = int(meta["step"]), int(meta["ema_step"])
-        if (out / "losses.json").exists():
-            history = json.loads((out / "losses.json").read_text())
-        norm = Normalizer.from_dict(meta["normalizer"])  # keep the normaliser the run started with
+               "data": _data_str(data), "obs_spec": d.obs_spec, "world_size": world}
+    start, history, norm = _resume(out, model, ema, opt, run_cfg, {"run": run_cfg, "train": [], "val": []}, d.norm)
     for g in opt.param_groups:
         g.setdefault("initial_lr", tc.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(tc.warmup_steps, tc.steps), last_epoch=start - 1)
@@ -208,22 +248,22 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
         loss_mod = DDP(loss_mod)
-
     name = name or out.name
     is_main = rank == 0
 
-    def checkpoint(step: int) -> None:
+    def save(step: int) -> None:
+        """Validate, then write ckpt/ (the EMA weights), a kept snapshot, train_state/ and losses.json."""
         if not is_main:
             return
-        val = {"step": step, "val_mse_nfe1": evaluate(ema.model, va, norm, 1, device, tc.seed)}
+        val = {"step": step, "val_mse_nfe1": evaluate(ema.model, d.val_sampler, norm, 1, device, tc.seed)}
         if p.default_nfe != 1:
-            val[f"val_mse_nfe{p.default_nfe}"] = evaluate(ema.model, va, norm, p.default_nfe, device, tc.seed)
+            val[f"val_mse_nfe{p.default_nfe}"] = evaluate(ema.model, d.val_sampler, norm, p.default_nfe, device, tc.seed)
         history["val"].append(val)
         training = {"steps": step, "config": config, "data": _data_str(data), "seed": tc.seed, "world_size": world,
-                    "train_episodes": int(len(train_eps)), "val_episodes": int(len(val_eps)), **val}
-        save_checkpoint(out / "ckpt", ema.model, norm, obs_spec, name, p.default_nfe, training)
+                    "train_episodes": int(len(d.train_eps)), "val_episodes": int(len(d.val_eps)), **val}
+        save_checkpoint(out / "ckpt", ema.model, norm, d.obs_spec, name, p.default_nfe, training)
         if keep_every and step % keep_every == 0:  # a snapshot kept for success-against-samples curves
-            save_checkpoint(out / f"ckpt-{step:06d}", ema.model, norm, obs_spec, name, p.default_nfe, training)
+            save_checkpoint(out / f"ckpt-{step:06d}", ema.model, norm, d.obs_spec, name, p.default_nfe, training)
         save_train_state(out, model, ema.model, opt, {"step": step, "ema_step": ema.step, "run": run_cfg,
                                                       "normalizer": norm.to_dict()})
         _write_json(out / "losses.json", history)
@@ -240,29 +280,23 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
     mask_warmup = tc.mask_warmup_steps if tc.mask_warmup_steps >= 0 else max(1, tc.steps // 10)
     for step in it:
         if step == mask_warmup or (step > mask_warmup and step == start):
-            for m in model.modules():
-                if hasattr(m, "freeze") and hasattr(m, "frozen"):
-                    m.freeze()
-                    if rank == 0 and bool(m.mask.all()):
-                        print(f"kf-train: warning: the frequency mask keeps every bin ({m.mask.numel()} of "
-                              f"{m.mask.numel()}) at alpha={m.alpha}: X_var = 0, so the variant branch is idle "
-                              "(v_var is constant); lower model.alpha or use a longer horizon", file=sys.stderr)
-        total, parts, gn = train_step(loss_mod, model, ema, opt, tr, norm, tc, step, rank, device)
+            _freeze_masks(model, alpha_warn=rank == 0)
+        total, parts, grad_norm = train_step(loss_mod, model, ema, opt, d.train_sampler, norm, tc, step, rank, device)
         sched.step()
         for k, v in {"loss": float(total.detach()), **parts}.items():
             acc[k] = acc.get(k, 0.0) + v
         n_acc += 1
         if (step + 1) % tc.log_every == 0 or step + 1 == tc.steps:
-            rec = {"step": step + 1, **{k: v / n_acc for k, v in acc.items()}, "grad_norm": float(gn),
+            rec = {"step": step + 1, **{k: v / n_acc for k, v in acc.items()}, "grad_norm": float(grad_norm),
                    "lr": sched.get_last_lr()[0], "elapsed_s": time.time() - t0}
             history["train"].append(rec)
             if bar is not None:
                 bar.set_postfix(loss=f"{rec['loss']:.4f}")
             acc, n_acc = {}, 0
         if (step + 1) % tc.ckpt_every == 0 and step + 1 < tc.steps:
-            checkpoint(step + 1)
+            save(step + 1)
     if start < tc.steps or not (out / "ckpt").exists():
-        checkpoint(tc.steps)
+        save(tc.steps)
     if world > 1:
         import torch.distributed as dist
         dist.barrier()
