@@ -6,7 +6,8 @@ For each checkpoint: held-out chunks of the demonstrations (the validation episo
 training split), one NFE-1 sample each from fixed noise, and the error (normalised action units):
 its mean square, its power per RFFT bin along tau (bin 0 is the chunk's mean, the last the Nyquist
 bin; summed over action dims, averaged over chunks) beside the demonstrations' own power per bin
-around their chunk mean, and the five action dimensions with the largest error. A sample whose error
+around their chunk mean, and the five action dimensions with the largest error. For a run directory
+also its settings that differ from its preset and its held-out NFE-1 MSE curve (losses.json). A sample whose error
 power in the high bins is far above the data's own is jagged where the demonstrations are smooth.
 """
 
@@ -20,6 +21,7 @@ import numpy as np
 import torch
 
 from koopmanflow.policy.checkpoint import load_checkpoint
+from koopmanflow.policy.config import get_preset
 from koopmanflow.policy.dataset import SequenceSampler, load_replay_buffers, split_episodes
 from koopmanflow.policy.normalizer import Normalizer
 from koopmanflow.policy.sampling import sample
@@ -41,7 +43,19 @@ def spectrum(ckpt: str, data: str, n: int) -> dict:
     power = lambda x: torch.fft.rfft(x, dim=1).abs().pow(2).sum(-1).mean(0) / x.shape[1]  # noqa: E731
     per_dim = err.pow(2).mean(dim=(0, 1))
     top = torch.topk(per_dim, 5)
-    return {"method": model.cfg.method, "steps": (cfg.get("training") or {}).get("steps"),
+    run = {}
+    losses = Path(ckpt) / "losses.json"
+    if losses.exists():  # a run directory: its settings that differ from the preset, its validation curve
+        hist = json.loads(losses.read_text())
+        rc = hist.get("run", {})
+        base = get_preset(rc.get("config", "small"))
+        changed = {f"train.{k}": v for k, v in rc.get("train", {}).items()
+                   if k in vars(base.train) and getattr(base.train, k) != (tuple(v) if isinstance(v, list) else v)}
+        changed.update({f"model.{k}": v for k, v in rc.get("model", {}).items()
+                        if k in vars(base.model) and getattr(base.model, k) != (tuple(v) if isinstance(v, list) else v)})
+        run = {"config": rc.get("config"), "set": changed,
+               "val_mse_nfe1": [[v["step"], round(v["val_mse_nfe1"], 6)] for v in hist.get("val", [])]}
+    return {"method": model.cfg.method, "steps": (cfg.get("training") or {}).get("steps"), **run,
             "mse": round(float(err.pow(2).mean()), 6),
             "error_power_per_bin": [round(float(v), 6) for v in power(err)],
             "data_power_per_bin": [round(float(v), 6) for v in power(x1 - x1.mean(1, keepdim=True))],
@@ -53,11 +67,14 @@ def main() -> int:
     ap.add_argument("--data", required=True)
     ap.add_argument("--ckpt", nargs="+", required=True)
     ap.add_argument("--n", type=int, default=256)
+    ap.add_argument("--note", action="append", default=[], metavar="CKPT=TEXT",
+                    help="a note kept beside a checkpoint's figures (e.g. what its run's code did differently)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
+    notes = dict(n.split("=", 1) for n in a.note)
     torch.set_num_threads(1)
     res = {"what": __doc__.split("\n")[0], "data": a.data, "chunks": a.n,
-           "checkpoints": {c: spectrum(c, a.data, a.n) for c in a.ckpt}}
+           "checkpoints": {c: {**spectrum(c, a.data, a.n), **({"note": notes[c]} if c in notes else {})} for c in a.ckpt}}
     Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
     print(json.dumps(res, indent=1))
     return 0

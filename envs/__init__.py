@@ -4,7 +4,13 @@ Importing this package registers every id with Gymnasium (string entry points on
 import happens until an env is built), so ``gymnasium.make("metaworld-assembly")`` works after
 ``import koopmanflow.envs``.
 """
-from koopmanflow.envs.registry import ENV_IDS, make_env, register_all
+import os
+
+# Headless rendering, set once for the whole package: MuJoCo reads MUJOCO_GL at its import, and every
+# env here renders depth; a caller's own choice is kept.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from koopmanflow.envs.registry import ENV_IDS, make_env, register_all  # noqa: E402
 
 register_all()
 

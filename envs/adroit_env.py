@@ -25,9 +25,7 @@ drawn from this env's ``np_random``.
 """
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import contextlib  # noqa: E402
 import io  # noqa: E402

@@ -6,7 +6,7 @@ workspace box, farthest-point sample to a fixed count. One class does this for a
 
 Rendering uses EGL with shadows and offscreen multisampling off (measured on the software-EGL
 development machine: shadows cost ~32 ms a frame, ~1 ms without), so the caller must set
-``MUJOCO_GL=egl`` before importing mujoco; this module sets it when it is unset.
+``MUJOCO_GL=egl`` before importing mujoco; the package (envs/__init__.py) sets it when it is unset.
 Back-projection, with f = (H/2) / tan(fovy/2):
 
     p_cam = (( u + 0.5 - W/2) d / f,  -(v + 0.5 - H/2) d / f,  -d)     (camera looks along -z)
@@ -20,9 +20,7 @@ centre, so the cloud still lies inside the box.
 """
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from collections.abc import Sequence  # noqa: E402
 

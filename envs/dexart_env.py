@@ -36,9 +36,7 @@ touches the object, "grasp" -- at least 3 of the 5 fingers/palm touch the object
 """
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from dataclasses import dataclass  # noqa: E402
 

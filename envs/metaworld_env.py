@@ -27,9 +27,7 @@ MetaWorld allows at most 500).
 """
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from typing import Any  # noqa: E402
 

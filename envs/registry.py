@@ -11,14 +11,10 @@ would add a second TimeLimit); the horizon is ``env.unwrapped.max_episode_steps`
 from __future__ import annotations
 
 import difflib
-import os
 from typing import Any
 
 import gymnasium
 
-# Headless rendering: MuJoCo reads MUJOCO_GL once, at its import, and every env here renders
-# depth. Set it as early as the package is imported (a caller's own choice is kept).
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 DEXART_TASKS: tuple[str, ...] = ("bucket", "laptop", "faucet", "toilet")
 
