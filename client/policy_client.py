@@ -225,12 +225,8 @@ class PolicyClient:
         with self._lock:
             request_id = next(self._ids)
             self.counters["requests"] += 1
-        payload = encode(ActRequest(id=request_id, obs=dict(obs), episode=episode, step=step, nfe=nfe, seed=seed,
-                                    recording=recording, rec_step=rec_step))
-        if len(payload) > self.meta.max_message_bytes:  # the server's Zenoh would drop it unanswered
-            raise PolicyError(TOO_LARGE, f"the request is {len(payload)} bytes, {self.keys.base} takes at most "
-                                         f"{self.meta.max_message_bytes}; send the observation its obs_spec describes "
-                                         f"({ {k: v.shape for k, v in self.meta.policy.obs_spec.items()} } per step)")
+        payload = self._encode(ActRequest(id=request_id, obs=dict(obs), episode=episode, step=step, nfe=nfe,
+                                          seed=seed, recording=recording, rec_step=rec_step))
         avoid: set[str] = set()
         failovers = 0
         last = "no live replica"
@@ -239,30 +235,15 @@ class PolicyClient:
             if replica is None:
                 last = f"no live replica of {self.keys.base} appeared within {self.timeout:.2f} s"
                 break
-            if replica != self._current:
-                if self._current is not None:
-                    failovers += 1
-                    with self._lock:
-                        self.counters["failovers"] += 1
-                    log.warning("failing over from replica %s to %s", self._current, replica)
-                self._check_new_replica(replica)
-                self._current = replica
+            failovers += self._switch_to(replica)
             if attempt:
                 with self._lock:
                     self.counters["retries"] += 1
             t0 = time.perf_counter()
-            result: ActReply | ErrorReply | None = None
-            r = self._first_reply(self._querier(replica).get(payload=payload))
-            if r is not None:  # one reply per request: the final message is not waited for
-                sample = r.ok
-                if sample is not None:
-                    result = decode_reply(sample.payload.to_bytes())
-                else:
-                    try:
-                        result = decode_reply(r.err.payload.to_bytes())
-                    except ProtocolError:  # a Zenoh error, e.g. 'Timeout'
-                        last = f"replica {replica}: {r.err.payload.to_string()}"
+            result, zenoh_error = self._ask(replica, payload)
             rtt = (time.perf_counter() - t0) * 1e3
+            if zenoh_error is not None:
+                last = f"replica {replica}: {zenoh_error}"
             if isinstance(result, ActReply):
                 return self._chunk(result, request_id, step, rtt, attempt + 1, failovers)
             if isinstance(result, ErrorReply):
@@ -276,6 +257,41 @@ class PolicyClient:
             avoid.add(replica)
         raise PolicyTimeout(f"request {request_id} to {self.keys.base} failed after {1 + self.retries} attempt(s) "
                             f"of {self.timeout:.2f} s: {last}")
+
+    def _encode(self, req: ActRequest) -> bytes:
+        """The request's bytes; refused here when over the server's limit (its Zenoh would drop it unanswered)."""
+        payload = encode(req)
+        if len(payload) > self.meta.max_message_bytes:
+            raise PolicyError(TOO_LARGE, f"the request is {len(payload)} bytes, {self.keys.base} takes at most "
+                                         f"{self.meta.max_message_bytes}; send the observation its obs_spec describes "
+                                         f"({ {k: v.shape for k, v in self.meta.policy.obs_spec.items()} } per step)")
+        return payload
+
+    def _switch_to(self, replica: str) -> int:
+        """Make ``replica`` the current one (checking its spec when new); 1 if that is a failover, else 0."""
+        if replica == self._current:
+            return 0
+        moved = self._current is not None
+        if moved:
+            with self._lock:
+                self.counters["failovers"] += 1
+            log.warning("failing over from replica %s to %s", self._current, replica)
+        self._check_new_replica(replica)
+        self._current = replica
+        return int(moved)
+
+    def _ask(self, replica: str, payload: bytes) -> tuple[ActReply | ErrorReply | None, str | None]:
+        """One query to one replica: (the decoded reply or None, Zenoh's own error text or None). One reply
+        per request: the query's final message is not waited for."""
+        r = self._first_reply(self._querier(replica).get(payload=payload))
+        if r is None:
+            return None, None
+        if r.ok is not None:
+            return decode_reply(r.ok.payload.to_bytes()), None
+        try:
+            return decode_reply(r.err.payload.to_bytes()), None
+        except ProtocolError:  # a Zenoh error, e.g. 'Timeout'
+            return None, r.err.payload.to_string()
 
     def _first_reply(self, replies) -> "zenoh.Reply | None":
         """The first reply of a query, or None when the query ends without one (the queryable went away).
