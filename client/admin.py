@@ -16,9 +16,8 @@ import sys
 
 import zenoh
 
-from koopmanflow.protocol import (ProtocolError, ReloadReply, ReloadRequest, TransportSettings, encode,
+from koopmanflow.protocol import (ErrorReply, ProtocolError, ReloadReply, ReloadRequest, TransportSettings, encode,
                                   parse_policy_key, unpackb)
-from koopmanflow.protocol.messages import ErrorReply
 from koopmanflow.protocol.transport import DEFAULT_ENDPOINT, add_transport_args
 
 from .chunk import PolicyError

@@ -38,6 +38,11 @@ DEFAULT_MAX_BATCH = 16  # requests per forward pass (kf-serve --max-batch)
 _STOP = object()
 
 
+def _checkpoint_of(meta: PolicyMetadata) -> str:
+    """The checkpoint id a policy's metadata names ('<name>@<hash>'; '' if none)."""
+    return str(meta.extra.get("checkpoint", ""))
+
+
 @dataclass
 class ServerConfig:
     """What one replica serves under which keys.
@@ -113,14 +118,14 @@ class PolicyServer:
         self.meta = Meta(
             policy=mp, replica=self.replica, max_batch=self.config.max_batch,
             server_version=koopmanflow.__version__, max_message_bytes=self.limits.max_message_bytes,
-            extra={"checkpoint": str(mp.extra.get("checkpoint", ""))},
+            extra={"checkpoint": _checkpoint_of(mp)},
         )
         self._meta_bytes = encode(self.meta)
 
     @property
     def checkpoint(self) -> str:
         """Which checkpoint serves now ('<name>@<hash>', from the policy's metadata; '' if it says none)."""
-        return str(self.meta_policy.extra.get("checkpoint", ""))
+        return _checkpoint_of(self.meta_policy)
 
     def swap(self, policy: Policy) -> str:
         """Serve ``policy`` from the next batch on; a batch already running finishes on the old one, and
@@ -191,7 +196,7 @@ class PolicyServer:
             except queue.Empty:
                 break
             if item is not _STOP:
-                self._dequeued(item)
+                self._release_bytes(len(item[2]))
                 self._refuse(item[0], OVERLOADED, "the replica is shutting down; retry on another replica")
         for ent in self._entities:
             try:
@@ -239,9 +244,9 @@ class PolicyServer:
             else:
                 self._queue.put((q, t_arr, raw))
 
-    def _dequeued(self, item) -> None:
+    def _release_bytes(self, n: int) -> None:
         with self._bytes_lock:
-            self._queued_bytes -= len(item[2])
+            self._queued_bytes -= n
 
     def _on_admin(self, q: zenoh.Query) -> None:
         """A reload request: checked here, run on a thread of its own (loading takes seconds), answered there."""
@@ -311,8 +316,7 @@ class PolicyServer:
                     stop = True
                     break
                 batch.append(item)
-            for it in batch:
-                self._dequeued(it)
+            self._release_bytes(sum(len(it[2]) for it in batch))  # one lock per batch, not per request
             try:
                 self._process(batch)
             except Exception:  # never let the worker die: answer everything in the batch
@@ -325,7 +329,7 @@ class PolicyServer:
     def _process(self, batch: list) -> None:
         t_start = time.perf_counter()
         policy, limits, meta = self.policy, self.limits, self.meta_policy  # one policy per batch, even mid-swap
-        ckpt = str(meta.extra.get("checkpoint", ""))
+        ckpt = _checkpoint_of(meta)
         groups: dict[int, list] = defaultdict(list)
         for q, t_arr, raw in batch:
             try:
