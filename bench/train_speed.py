@@ -1,20 +1,24 @@
-"""Training throughput of kf-train (samples/s) with and without its exact shortcuts, and where a step goes.
+"""Training throughput of kf-train (samples/s): the plain computation against kf-train's default, and where a step goes.
 
     python bench/train_speed.py [--config small] [--steps 20] [--rounds 3] [--threads 2]
                                 [--quality-data data/laptop.zarr --quality-steps 300] [--out results/bench_train.json]
 
 For each batch shape (dexart-bucket: 30-d state, 2 x 512 points, 30-d action; MetaWorld: 9-d state,
 2 x 512 points, 4-d action; batch 128, `small`), one optimiser step is kf-train's own ``train_step``
-(policy/train.py) on a synthetic replay buffer of that shape. Two variants, measured in one run,
+(policy/train.py) on a synthetic replay buffer of that shape. Three variants, measured in one run,
 round-robin (``--rounds`` rounds of ``--steps`` timed steps each, medians), so machine noise hits both:
 - ``plain``: ``train.shortcuts=false``, the computation written out as the paper states it;
-- ``shortcuts``: the default (the selected-point backward of the point-cloud encoder, the value-last
-  cross-attention, the teacher's two evaluations in one call, fused AdamW). Both give the same values
-  and gradients up to float rounding (tests/policy/test_train_speed.py).
+- ``shortcuts``: the exact rearrangements (the selected-point backward of the point-cloud encoder and
+  its autograd-free pass in cache-sized chunks, the value-last cross-attention, the teacher's two
+  evaluations in one call, fused AdamW), eager. The same values and gradients up to float rounding
+  (tests/policy/test_train_speed.py);
+- ``default``: what kf-train runs at ``small``: the shortcuts and ``train.compile`` (torch.compile of
+  the encoders and the velocity field of student and teacher; its compile time is ``warmup_s``).
+Every variant has its frequency masks frozen, as a run has after its warm-up (10% of the steps).
 Each part's share of a step (data loading, encoders, student velocity, EMA teacher, backward,
 optimiser, EMA update) comes from torch.profiler ranges (``kf/...``) over a separate profiled round.
 
-Quality (``--quality-data``): two kf-train runs on the same data and seed, shortcuts on and off, for
+Quality (``--quality-data``): two kf-train runs on the same data and seed, plain and default, for
 ``--quality-steps`` steps at batch 128; their held-out NFE-1 MSE (kf-train's own validation, the same
 fixed draws) at equal samples seen is written beside the speeds.
 """
@@ -57,19 +61,26 @@ def synthetic_buffer(state_dim: int, action_dim: int, episodes: int = 100, lengt
     return ReplayBuffer({k: v.astype(np.float32) for k, v in data.items()}, np.arange(1, episodes + 1) * length)
 
 
+VARIANTS = {"plain": (False, False), "shortcuts": (True, False), "default": (True, True)}  # (shortcuts, compile)
+
+
 class Variant:
-    def __init__(self, config: str, buf: ReplayBuffer, shortcuts: bool, seed: int = 0):
+    def __init__(self, config: str, buf: ReplayBuffer, shortcuts: bool, compiled: bool = False, seed: int = 0):
         p = get_preset(config)
         self.tc, mc = p.train, p.model
-        self.tc.shortcuts = shortcuts
+        self.tc.shortcuts, self.tc.compile = shortcuts, compiled
         torch.manual_seed(seed)
         self.sampler = SequenceSampler(buf, np.arange(buf.n_episodes), mc.n_obs_steps, mc.horizon)
         self.norm = Normalizer.fit({k: v[::10] for k, v in buf.data.items()})
         self.model = KoopmanFlowNet(mc, buf.obs_spec(), buf.action_dim).train().set_training_shortcuts(shortcuts)
+        for m in self.model.modules():  # the steady state of a run: the frequency mask frozen after its warm-up
+            if hasattr(m, "freeze") and hasattr(m, "frozen"):
+                m.freeze()
         self.ema = EMA(self.model, self.tc.ema_max_decay, self.tc.ema_power)
         self.opt = make_optimizer(self.model, self.tc)
-        self.loss_mod = LossModule(self.model)
+        self.loss_mod = LossModule(self.model, compiled=compiled)
         self.step = 0
+        self.compile_s = 0.0
 
     def run(self, n: int) -> float:
         t0 = time.perf_counter()
@@ -93,10 +104,12 @@ class Variant:
 def bench_shape(name: str, config: str, steps: int, rounds: int) -> dict:
     S, A = SHAPES[name]
     buf = synthetic_buffer(S, A)
-    variants = {"plain": Variant(config, buf, False), "shortcuts": Variant(config, buf, True)}
+    variants = {k: Variant(config, buf, sc, comp) for k, (sc, comp) in VARIANTS.items()}
     batch = variants["plain"].tc.batch_size
     for v in variants.values():
-        v.run(3)  # warm-up
+        t0 = time.perf_counter()
+        v.run(3)  # warm-up (the compiled variant compiles here)
+        v.compile_s = round(time.perf_counter() - t0, 1)
     times: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(rounds):
         for k, v in variants.items():
@@ -105,24 +118,27 @@ def bench_shape(name: str, config: str, steps: int, rounds: int) -> dict:
     for k, v in variants.items():
         med = statistics.median(times[k])
         res[k] = {"step_s_median": round(med, 4), "step_s_rounds": [round(x, 4) for x in times[k]],
-                  "samples_per_s": round(batch / med, 1), "parts_ms": v.shares(max(3, steps // 4))}
-    res["speedup"] = round(res["shortcuts"]["samples_per_s"] / res["plain"]["samples_per_s"], 3)
+                  "samples_per_s": round(batch / med, 1), "warmup_s": v.compile_s,
+                  "parts_ms": v.shares(max(3, steps // 4))}
+    res["speedup_shortcuts"] = round(res["shortcuts"]["samples_per_s"] / res["plain"]["samples_per_s"], 3)
+    res["speedup"] = round(res["default"]["samples_per_s"] / res["plain"]["samples_per_s"], 3)
     return res
 
 
 def quality(data: str, config: str, steps: int, overrides: list[str]) -> dict:
     out = {"data": data, "config": config, "steps": steps, "overrides": overrides}
     with tempfile.TemporaryDirectory() as tmp:
-        for k, on in (("plain", False), ("shortcuts", True)):
+        for k in ("plain", "default"):
+            sc, comp = VARIANTS[k]
             t0 = time.perf_counter()
-            h = train(data, config, Path(tmp) / k, steps=steps, overrides=[*overrides, f"train.shortcuts={str(on).lower()}",
-                                                                           f"train.ckpt_every={max(1, steps // 3)}"],
-                      progress=False)
+            h = train(data, config, Path(tmp) / k, steps=steps, overrides=[
+                *overrides, f"train.shortcuts={str(sc).lower()}", f"train.compile={str(comp).lower()}",
+                f"train.ckpt_every={max(1, steps // 3)}"], progress=False)
             out[k] = {"val": h["val"], "wall_s": round(time.perf_counter() - t0, 1),
                       "final_train_loss": h["train"][-1]["loss"]}
-    a, b = out["plain"]["val"][-1]["val_mse_nfe1"], out["shortcuts"]["val"][-1]["val_mse_nfe1"]
+    a, b = out["plain"]["val"][-1]["val_mse_nfe1"], out["default"]["val"][-1]["val_mse_nfe1"]
     out["val_mse_nfe1_ratio"] = round(b / a, 4)
-    out["wall_speedup"] = round(out["plain"]["wall_s"] / out["shortcuts"]["wall_s"], 3)
+    out["wall_speedup"] = round(out["plain"]["wall_s"] / out["default"]["wall_s"], 3)
     return out
 
 
@@ -146,13 +162,13 @@ def main() -> int:
     for s in a.shapes:
         res["shapes"][s] = bench_shape(s, a.config, a.steps, a.rounds)
         r = res["shapes"][s]
-        print(f"{s}: plain {r['plain']['samples_per_s']} samples/s, shortcuts {r['shortcuts']['samples_per_s']} "
-              f"samples/s: x{r['speedup']}", flush=True)
+        print(f"{s}: plain {r['plain']['samples_per_s']} samples/s, shortcuts {r['shortcuts']['samples_per_s']}, "
+              f"default (shortcuts + compile) {r['default']['samples_per_s']}: x{r['speedup']}", flush=True)
     if a.quality_data:
         res["quality"] = quality(a.quality_data, a.config, a.quality_steps, a.quality_set)
         q = res["quality"]
         print(f"quality on {a.quality_data}, {a.quality_steps} steps: val NFE-1 MSE plain "
-              f"{q['plain']['val'][-1]['val_mse_nfe1']:.5f}, shortcuts {q['shortcuts']['val'][-1]['val_mse_nfe1']:.5f} "
+              f"{q['plain']['val'][-1]['val_mse_nfe1']:.5f}, default {q['default']['val'][-1]['val_mse_nfe1']:.5f} "
               f"(ratio {q['val_mse_nfe1_ratio']}); wall x{q['wall_speedup']}", flush=True)
     res["load_avg_after"] = os.getloadavg()[0]
     out = Path(a.out)

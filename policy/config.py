@@ -69,7 +69,8 @@ class ModelConfig:
     dmd_solver: str = "gram"
     """gram: K_loc = Y (X^T X + lambda I)^-1 X^T | svd: thin SVD with filter factors s/(s^2+lambda)."""
     dmd_step: str = "onestep"
-    """onestep: h_var[tau] from K_loc Z_{tau-1} (DMD one-step reconstruction) | advance: K_loc Z_tau (see dmd.localized_dmd)."""
+    """onestep: h_var[tau] from K_loc Z_{tau-1} (DMD one-step reconstruction) | advance: K_loc Z_tau |
+    identity: no DMD, K_loc = I (the ablation; see dmd.localized_dmd)."""
     tau_w: int = 0
     """DMD window length; 0 means the paper's max(4, T // 4)."""
     koopman_recon: bool = False
@@ -82,8 +83,8 @@ class ModelConfig:
             raise ConfigError(f"hkffn_blocks must be 'last' or 'all', got {self.hkffn_blocks!r}")
         if self.dmd_solver not in ("gram", "svd"):
             raise ConfigError(f"dmd_solver must be 'gram' or 'svd', got {self.dmd_solver!r}")
-        if self.dmd_step not in ("onestep", "advance"):
-            raise ConfigError(f"dmd_step must be 'onestep' or 'advance', got {self.dmd_step!r}")
+        if self.dmd_step not in ("onestep", "advance", "identity"):
+            raise ConfigError(f"dmd_step must be 'onestep', 'advance' or 'identity', got {self.dmd_step!r}")
         if not 0.0 < self.alpha <= 1.0:
             raise ConfigError(f"alpha must be in (0, 1], got {self.alpha}")
         if self.horizon < 2:
@@ -121,8 +122,9 @@ class TrainConfig:
     """consistency batch ratio r_ct (paper: 0.2; ManiFlow: 0.25)."""
     lambda_dec: float = 0.5
     """lambda_dec weighting L_decoupled (paper: 0.5)."""
-    lambda_temporal: float = 0.1
-    """L_temp_diff and L_change_rate weight (appendix B gives none; ours 0.1)."""
+    lambda_temporal: float = 0.01
+    """L_temp_diff and L_change_rate weight (appendix B gives none; ours 0.01, chosen on held-out
+    NFE-1 MSE: 0.1 doubled it, results/diag_koopmanflow_fit.json)."""
     lambda_spatial: float = 0.01
     """L_spatial weight (appendix B gives none; ours 0.01)."""
     lambda_recon: float = 0.1
@@ -161,6 +163,12 @@ class TrainConfig:
     """exact rearrangements of the training step (the same values and gradients up to float rounding):
     selected-point backward in the point-cloud encoder, value-last cross-attention, the teacher's two
     evaluations in one batched call, fused AdamW. false: the plain computation (for checking)."""
+    compile: bool = False
+    """torch.compile the encoders and the velocity field of the student and the EMA teacher for the
+    training step (validation and checkpoints stay eager; `small` turns it on). It costs a compile at
+    start and once more when the frequency mask freezes (about 100 s on 2 cores the first time, less
+    from inductor's cache) and pays from about 1500 steps. Where the compiler fails, training goes on
+    eagerly with a warning."""
 
     def validate(self) -> "TrainConfig":
         if not 0.0 <= self.r_ct < 1.0:
@@ -198,7 +206,7 @@ def _preset(name: str) -> Preset:
         return Preset(
             ModelConfig(d_model=128, n_layers=4, n_heads=4, state_hidden=128, pc_hidden=(32, 64), pc_num_tokens=32,
                         koopman_dim=128, dynamic_dim=128),
-            TrainConfig(batch_size=128, steps=2500, lr=5e-4, warmup_steps=100, ckpt_every=250),
+            TrainConfig(batch_size=128, steps=2500, lr=5e-4, warmup_steps=100, ckpt_every=250, compile=True),
         )
     if name == "small-h16":
         p = _preset("small")

@@ -94,6 +94,7 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
       velocity needs at tau (the noise of x_t at tau) must already sit at tau-1 in h_in. We default to
       onestep for that reason; on the dexart demos at T = 4 both trained to the same loss
       (results/diag_hkffn_learning.json).
+    - ``identity``: no DMD (K_loc = I), the ablation that measures what the local operator adds.
     How windows tile T (ours):
     - the windows are all tau_w-long runs of consecutive steps (stride 1, T - tau_w + 1 of them);
     - step tau uses the window centred on it, clamped at the ends: start = clip(tau - tau_w // 2, 0, T - tau_w),
@@ -109,8 +110,10 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
     so out[:, tau] = z_tau - lambda (G^-1 Y^T)[j, :]: one solve against Y^T and a subtraction (exact
     algebra; a third of the ops, which is what costs at batch 1).
     """
-    if step not in ("onestep", "advance"):
-        raise ValueError(f"step must be 'onestep' or 'advance', got {step!r}")
+    if step not in ("onestep", "advance", "identity"):
+        raise ValueError(f"step must be 'onestep', 'advance' or 'identity', got {step!r}")
+    if step == "identity":  # the no-DMD ablation: K_loc = I, h_var = D_var(E_var(X_var))
+        return Z
     Bsz, T, d = Z.shape
     w = min(tau_w, T)
     if step == "onestep" and solver == "gram":

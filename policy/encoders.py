@@ -26,7 +26,9 @@ class PointCloudEncoder(nn.Module):
     so the per-point MLP runs once over all N points without autograd (to find the winners) and again,
     with autograd, over the <= C + K points that receive gradient (C = output channels, K = tokens;
     96 of 512 at ``small``). The MLP acts on each point alone, so the recomputed features of those
-    points are the features of the full pass. ``selected_backward = False`` turns the shortcut off.
+    points are the features of the full pass, and the autograd-free pass (as the teacher's and
+    inference's whole pass) runs over cache-sized chunks of the batch. ``selected_backward = False``
+    turns both off.
     """
 
     def __init__(self, hidden: tuple[int, ...], out_dim: int, num_tokens: int):
@@ -45,16 +47,32 @@ class PointCloudEncoder(nn.Module):
         K = min(self.num_tokens, N)
         return torch.linspace(0, N - 1, K, device=device).round().long()
 
+    CHUNK_POINTS = 16384
+    """points per chunk of the autograd-free pass (ours: the (points x 64) float activations of a
+    chunk, 4 MiB, stay in cache; on 2 CPU cores the all-points pass at batch 128 ran 2.5x faster)."""
+
+    def _chunked(self, pc: torch.Tensor, reduce) -> tuple[torch.Tensor, ...]:
+        """``reduce(self.mlp(pc))`` computed over chunks of the batch; the MLP acts on each point alone,
+        so the result is the one of a single pass."""
+        per = max(1, self.CHUNK_POINTS // max(1, pc.shape[1] * pc.shape[2]))
+        if pc.shape[0] <= per:
+            return reduce(self.mlp(pc))
+        parts = [reduce(self.mlp(c)) for c in pc.split(per)]
+        return tuple(torch.cat(p) for p in zip(*parts))
+
     def forward(self, pc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # pc: (B, S, N, 3) -> global (B, S, out), tokens (B, S * K, out)
         idx = self._token_index(pc.shape[2], pc.device)
         C = self.token_proj.in_features
         if not (torch.is_grad_enabled() and self.selected_backward) or pc.shape[2] <= C + len(idx):
-            f = self.mlp(pc)
-            pooled, tok_f = f.amax(dim=2), f[:, :, idx]
+            if torch.is_grad_enabled() or not self.selected_backward:
+                f = self.mlp(pc)
+                pooled, tok_f = f.amax(dim=2), f[:, :, idx]
+            else:  # no autograd (the teacher, inference): the per-point MLP in cache-sized chunks
+                pooled, tok_f = self._chunked(pc, lambda f: (f.amax(dim=2), f[:, :, idx]))
         else:
-            with torch.no_grad():
-                win = self.mlp(pc).argmax(dim=2)  # (B, S, C): the point that wins each channel
+            with torch.no_grad():  # the point that wins each channel, (B, S, C)
+                win = self._chunked(pc, lambda f: (f.argmax(dim=2),))[0]
             sel = torch.cat([win, idx.expand(*win.shape[:2], -1)], dim=2)  # (B, S, C + K)
             pts = torch.gather(pc, 2, sel.unsqueeze(-1).expand(-1, -1, -1, 3))
             f = self.mlp(pts)  # (B, S, C + K, C), with autograd

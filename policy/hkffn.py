@@ -80,10 +80,17 @@ class FourierFilter(nn.Module):
         self.register_buffer("count", torch.zeros((), dtype=torch.long))
         self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T))
         self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
+        self._frozen = False  # the buffer's value as a Python bool: no tensor read per call (torch.compile)
 
     def freeze(self) -> None:
         self.frozen.fill_(True)
+        self._frozen = True
 
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self._frozen = bool(self.frozen)
+
+    @torch.compiler.disable  # runs eagerly under train.compile: its step count would recompile every step
     @torch.no_grad()
     def update(self, spec: torch.Tensor) -> None:
         amp = spec.abs().float().mean(dim=(0, 2))  # (T//2+1,): averaged over batch and channels
@@ -102,7 +109,7 @@ class FourierFilter(nn.Module):
         return torch.fft.irfft(spec, n=self.T, dim=0).to(dtype=dtype, device=device or self.mask.device)
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if self.training and not bool(self.frozen):
+        if self.training and not self._frozen:
             self.update(torch.fft.rfft(h.detach().float(), dim=1))  # (B, T//2+1, D)
         x_inv = self.projector(h.dtype, h.device) @ h
         return x_inv, h - x_inv

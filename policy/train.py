@@ -38,15 +38,61 @@ from .plots import plot_losses
 from .sampling import sample
 
 
-class LossModule(nn.Module):
-    """Wraps the model so DistributedDataParallel sees the whole loss computation as its forward."""
+class _Compiled:
+    """A model seen through torch.compile'd ``encode_obs`` and ``velocity`` (``train.compile``); every
+    other attribute is the model's own. The model itself stays eager (validation, checkpoints)."""
+
+    warned = False
 
     def __init__(self, model: KoopmanFlowNet):
+        self._model = model
+        self.encode_obs = self._guarded(model.encode_obs)
+        self.velocity = self._guarded(model.velocity)
+
+    @classmethod
+    def _guarded(cls, fn):
+        """fn compiled; where the compiler itself fails (no C++ compiler, an unsupported platform) the
+        call runs eagerly from then on, with one warning. An error of the computation itself is raised
+        by the eager retry."""
+        state = {"fn": torch.compile(fn, dynamic=False)}
+
+        def call(*args, **kwargs):
+            try:
+                return state["fn"](*args, **kwargs)
+            except Exception as e:  # noqa: BLE001 - only the compiler's failure falls back (see above)
+                if state["fn"] is fn:
+                    raise
+                state["fn"] = fn
+                if not cls.warned:
+                    cls.warned = True
+                    print(f"kf-train: warning: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
+                          "training eagerly (train.compile=false does so without trying)", file=sys.stderr)
+                return fn(*args, **kwargs)
+        return call
+
+    def __getattr__(self, name: str):
+        return getattr(self._model, name)
+
+
+class LossModule(nn.Module):
+    """Wraps the model so DistributedDataParallel sees the whole loss computation as its forward.
+    With ``compiled`` the loss runs through compiled views of the student and of the teacher."""
+
+    def __init__(self, model: KoopmanFlowNet, compiled: bool = False):
         super().__init__()
         self.model = model
+        self.compiled = compiled
+        self._views: dict[int, _Compiled] = {}
+
+    def _view(self, m: KoopmanFlowNet):
+        if not self.compiled:
+            return m
+        if id(m) not in self._views:
+            self._views[id(m)] = _Compiled(m)
+        return self._views[id(m)]
 
     def forward(self, teacher, obs, x1, cfg, gen):
-        return fused_loss(self.model, teacher, obs, x1, cfg, gen)
+        return fused_loss(self._view(self.model), self._view(teacher), obs, x1, cfg, gen)
 
 
 def apply_overrides(p: Preset, items: list[str]) -> Preset:
@@ -244,7 +290,7 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         g.setdefault("initial_lr", tc.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(tc.warmup_steps, tc.steps), last_epoch=start - 1)
 
-    loss_mod: nn.Module = LossModule(model)
+    loss_mod: nn.Module = LossModule(model, compiled=tc.compile)
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
         loss_mod = DDP(loss_mod)

@@ -5,6 +5,8 @@
 #   2. kf-train each method (runs/ladder/<task>-<method>; resumable: a cut run continues)
 #   3. kf-eval the run's last checkpoint, 50 episodes from seed 100000 (results/ladder/<task>-<method>.json)
 # Every stage prints how long it took here. Re-running skips finished stages, so it can be cut and resumed.
+# Two may run at once, one per core (SET="model.alpha=0.8 train.num_threads=1" in each: two 1-thread
+# runs gave 1.3x the throughput of one 2-thread run here); a cell another one holds is skipped.
 #   TASKS="metaworld-drawer-open dexart-laptop" METHODS="koopmanflow cfm fm" STEPS=3000 scripts/ladder.sh
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
@@ -39,6 +41,11 @@ for task in $TASKS; do
     run=runs/ladder/$task-$method
     sets=(); for s in $SET; do sets+=(--set "$s"); done
     case "$task" in dexart-*) for s in $SET_DEXART; do sets+=(--set "$s"); done ;; esac
+    mkdir -p "$(dirname "$run")"
+    if ! mkdir "$run.lock" 2>/dev/null; then  # another ladder.sh is on this cell
+      echo "== skip $task $method: $run.lock is held by another ladder.sh"; continue
+    fi
+    trap 'rmdir "$run.lock" 2>/dev/null' EXIT
     if [ ! -f "$run/done" ]; then
       stage "train $task $method" $NICE "$BIN/kf-train" --data "$data" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
         --name "$task-$method" --out "$run" --no-progress
@@ -51,6 +58,7 @@ for task in $TASKS; do
       [ -f "$out" ] || stage "eval $task $method $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$task" \
         --episodes "$EPISODES" "${iflag[@]}" --json "$out" --no-progress
     done
+    rmdir "$run.lock"
   done
 done
 echo "ladder done: results/ladder/"

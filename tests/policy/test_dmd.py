@@ -81,6 +81,12 @@ def test_localized_dmd_rejects_an_unknown_step():
         localized_dmd(torch.randn(1, 4, 3), 4, 1e-3, step="back")
 
 
+def test_localized_dmd_identity_is_the_no_dmd_ablation():
+    Z = torch.randn(2, 8, 5)
+    assert torch.equal(localized_dmd(Z, 4, 1e-3, step="identity"), Z)
+    assert not torch.allclose(localized_dmd(Z, 4, 1e-3, step="advance"), Z, atol=1e-3)
+
+
 def test_localized_dmd_gradients_flow_and_are_finite():
     Z = torch.randn(3, 4, 16, requires_grad=True)
     localized_dmd(Z, 4, 1e-3).pow(2).sum().backward()

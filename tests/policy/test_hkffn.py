@@ -90,18 +90,20 @@ def test_projector_follows_any_change_of_the_mask():
         assert torch.allclose(f(h)[0], ref, atol=1e-12)
 
 
-def _perturbed_hkffn(seed: int = 0, dynamic_dim: int = 24) -> HybridKoopmanFFN:
+def _perturbed_hkffn(seed: int = 0, dynamic_dim: int = 24, dmd_step: str = "onestep") -> HybridKoopmanFFN:
     torch.manual_seed(seed)
-    hk = HybridKoopmanFFN(32, 5, 16, 0.85, 0.99, 16, dynamic_dim, 4, 1e-3, "gram", zero_init=False)
+    hk = HybridKoopmanFFN(32, 5, 16, 0.85, 0.99, 16, dynamic_dim, 4, 1e-3, "gram", zero_init=False,
+                          dmd_step=dmd_step)
     with torch.no_grad():
         for p in hk.parameters():  # the zero-initialised MLP layers must count too
             p.add_(0.1 * torch.randn_like(p))
     return hk.eval()
 
 
-@pytest.mark.parametrize("dynamic_dim", [24, 16])  # 16 == koopman_dim: the two branches run stacked
-def test_folded_inference_path_equals_the_module_path(dynamic_dim):
-    hk = _perturbed_hkffn(dynamic_dim=dynamic_dim)
+@pytest.mark.parametrize("dynamic_dim,dmd_step", [(24, "onestep"), (16, "onestep"), (16, "advance"),
+                                                  (24, "identity")])  # 16 == koopman_dim: the branches run stacked
+def test_folded_inference_path_equals_the_module_path(dynamic_dim, dmd_step):
+    hk = _perturbed_hkffn(dynamic_dim=dynamic_dim, dmd_step=dmd_step)
     h = torch.randn(3, 16, 32)
     ref_inv, ref_var, _ = hk(h)  # not folded: the module path
     hk.fold_for_inference()

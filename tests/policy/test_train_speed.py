@@ -44,6 +44,22 @@ def test_selected_point_backward_matches_the_full_backward():
     assert enc.mlp[0].weight.grad.abs().sum() > 0  # the gradient reaches the first layer
 
 
+def test_the_chunked_autograd_free_pass_is_one_pass(monkeypatch):
+    torch.manual_seed(2)
+    enc = PointCloudEncoder((16, 24), 32, 8)
+    pc = torch.rand(7, 2, 64, 3) * 2 - 1
+    with torch.no_grad():
+        enc.selected_backward = False
+        ref = enc(pc)
+        enc.selected_backward = True
+        monkeypatch.setattr(PointCloudEncoder, "CHUNK_POINTS", 2 * 64 * 3)  # chunks of 3, 3 and 1 samples
+        got = enc(pc)
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+    f = enc.mlp(pc)
+    assert torch.equal(enc._chunked(pc, lambda x: (x.argmax(dim=2),))[0], f.argmax(dim=2))
+
+
 def test_value_last_cross_attention_matches_sdpa():
     torch.manual_seed(1)
     att = Attention(32, 4, cross=True)
@@ -84,3 +100,51 @@ def test_fused_loss_with_and_without_shortcuts_agree():
     assert abs(res[True][0] - res[False][0]) < 1e-5 * abs(res[False][0])
     assert res[True][1].keys() == res[False][1].keys() and {"ct", "ct_inv", "var_flow"} <= set(res[True][1])
     _close(res[True][2], res[False][2], rtol=1e-3)
+
+
+def _tiny_case():
+    p = get_preset("tiny")
+    torch.manual_seed(2)
+    model = KoopmanFlowNet(p.model, SPEC, 5).train()
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(0.05 * torch.randn_like(prm))
+    for m in model.modules():  # as after the mask's warm-up
+        if hasattr(m, "freeze") and hasattr(m, "frozen"):
+            m.freeze()
+    obs = {"agent_pos": torch.randn(16, 2, 7), "point_cloud": torch.rand(16, 2, 64, 3) * 2 - 1}
+    return p, model, EMA(model).model, obs, torch.randn(16, 4, 5).clamp(-1, 1)
+
+
+def test_the_compiled_training_step_gives_the_eager_loss_and_gradients():
+    from koopmanflow.policy.train import LossModule
+
+    p, model, teacher, obs, x1 = _tiny_case()
+    res = {}
+    for compiled in (False, True):
+        m = copy.deepcopy(model)
+        total, parts = LossModule(m, compiled=compiled)(teacher, obs, x1, p.train, torch.Generator().manual_seed(3))
+        total.backward()
+        res[compiled] = (float(total.detach()), parts, _grads(m))
+    assert abs(res[True][0] - res[False][0]) < 1e-4 * abs(res[False][0])
+    assert res[True][1].keys() == res[False][1].keys()
+    _close(res[True][2], res[False][2], rtol=1e-3)
+
+
+def test_a_failing_compiler_falls_back_to_eager_with_one_warning(monkeypatch, capsys):
+    from koopmanflow.policy import train as train_mod
+
+    def broken_compile(fn, **kw):
+        def call(*a, **k):
+            raise RuntimeError("no C++ compiler")
+        return call
+    monkeypatch.setattr(train_mod.torch, "compile", broken_compile)
+    monkeypatch.setattr(train_mod._Compiled, "warned", False)
+    p, model, teacher, obs, x1 = _tiny_case()
+    ref, _ = fused_loss(model, teacher, obs, x1, p.train, torch.Generator().manual_seed(3))
+    lm = train_mod.LossModule(model, compiled=True)
+    for _ in range(2):
+        total, _ = lm(teacher, obs, x1, p.train, torch.Generator().manual_seed(3))
+        assert torch.allclose(total, ref)
+    err = capsys.readouterr().err
+    assert err.count("torch.compile failed") == 1 and "no C++ compiler" in err

@@ -1,0 +1,147 @@
+"""The ladder's and the ablations' tables and bar plot, from the per-episode JSON files of kf-eval.
+
+    python bench/ladder_report.py [--results results] [--png docs/ladder.png] [--json results/ladder_summary.json]
+
+Reads ``results/ladder/<task>-<method>[-seen|-unseen].json`` (scripts/ladder.sh) and
+``results/ablation/<task>-<variant>[-nfe<K>].json`` (scripts/ablations.sh); prints the two tables as
+Markdown (success % over the episodes of each cell, the paper's figures beside them), writes their
+numbers with the file behind each cell to ``--json`` and a bar plot of the ladder to ``--png``.
+A cell without its file is "not run". Nothing here trains or evaluates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+METHODS = (("koopmanflow", "KoopmanFlow", 1), ("cfm", "cfm", 1), ("fm", "fm", 10))
+METAWORLD = ("drawer-open", "door-open", "button-press-topdown", "plate-slide", "window-open", "lever-pull")
+# columns: (label, file stem under results/ladder/)
+COLUMNS = [*((t, f"metaworld-{t}") for t in METAWORLD),
+           ("dexart-laptop seen", "dexart-laptop-{m}-seen"), ("dexart-laptop unseen", "dexart-laptop-{m}-unseen"),
+           ("dexart-bucket seen", "dexart-bucket-{m}-seen"), ("dexart-bucket unseen", "dexart-bucket-{m}-unseen"),
+           ("adroit-door", "adroit-door")]
+# the paper's KoopmanFlow figures, another simulator and protocol (its multi-task MetaWorld table,
+# DexArt laptop, Adroit door); None where it gives none
+PAPER = {"KoopmanFlow": {"drawer-open": 100, "door-open": 100, "button-press-topdown": 100, "plate-slide": 100,
+                         "window-open": 100, "lever-pull": 85, "dexart-laptop seen": 98.3, "dexart-bucket seen": 58.0,
+                         "adroit-door": 86.3},
+         "other": {"dexart-laptop seen": ("ManiFlow", 93.0), "dexart-bucket seen": ("ManiFlow", 35.3),
+                   "adroit-door": ("DP3", 76.7)}}
+ABLATIONS = (("full", "KoopmanFlow (default)"), ("no_dec", "lambda_dec = 0"), ("mlp_readout", "HKFFN -> MLP readout"),
+             ("no_reg", "without L_reg"), ("no_ct", "without L_CT"), ("dmd_advance", "DMD readout `advance`"),
+             ("dmd_identity", "no DMD (K_loc = I)"))
+
+
+def _cell(path: Path) -> dict | None:
+    if not path.exists():
+        return None
+    d = json.loads(path.read_text())
+    n = len(d["episodes"]) if isinstance(d.get("episodes"), list) else int(d.get("episodes", 0))
+    tr = (d.get("checkpoint") or {}).get("training") or {}
+    return {"file": str(path), "successes": int(d["successes"]), "episodes": n, "success_pct": round(100 * d["success_rate"], 1),
+            "nfe": d.get("nfe"), "steps": tr.get("steps"), "val_mse_nfe1": tr.get("val_mse_nfe1")}
+
+
+def _stem(col_stem: str, method: str) -> str:
+    return col_stem.format(m=method) if "{m}" in col_stem else f"{col_stem}-{method}"
+
+
+def ladder(results: Path) -> dict:
+    out = {}
+    for key, label, nfe in METHODS:
+        out[f"{label} NFE {nfe}"] = {col: _cell(results / "ladder" / f"{_stem(stem, key)}.json") for col, stem in COLUMNS}
+    return out
+
+
+def ablations(results: Path) -> dict:
+    tasks = sorted({p.name.rsplit("-full", 1)[0] for p in (results / "ablation").glob("*-full.json")})
+    out = {}
+    for task in tasks:
+        rows = {label: _cell(results / "ablation" / f"{task}-{v}.json") for v, label in ABLATIONS}
+        for k in (2, 5, 10):
+            rows[f"KoopmanFlow NFE {k}"] = _cell(results / "ablation" / f"{task}-full-nfe{k}.json")
+        out[task] = rows
+    return out
+
+
+def _fmt(c: dict | None) -> str:
+    return "not run" if c is None else f"{c['success_pct']:g}"
+
+
+def _mean_metaworld(row: dict) -> str:
+    cells = [row[t] for t in METAWORLD]
+    if any(c is None for c in cells):
+        return "-"
+    return f"{sum(c['success_pct'] for c in cells) / len(cells):.1f}"
+
+
+def markdown(lad: dict, abl: dict) -> str:
+    cols = [c for c, _ in COLUMNS]
+    lines = ["| method | " + " | ".join(cols) + " | MetaWorld mean |", "| --- |" + " --- |" * (len(cols) + 1)]
+    for row_name, row in lad.items():
+        lines.append(f"| {row_name} | " + " | ".join(_fmt(row[c]) for c in cols) + f" | {_mean_metaworld(row)} |")
+    paper = PAPER["KoopmanFlow"]
+    lines.append("| paper: KoopmanFlow | " + " | ".join(f"{paper[c]:g}" if c in paper else "" for c in cols)
+                 + f" | {sum(paper[t] for t in METAWORLD) / len(METAWORLD):.1f} |")
+    other = PAPER["other"]
+    lines.append("| paper: best baseline | " + " | ".join(f"{other[c][1]:g} ({other[c][0]})" if c in other else "" for c in cols)
+                 + " | |")
+    for task, rows in abl.items():
+        lines += ["", f"Ablations on {task} (success %, held-out NFE-1 MSE):", "", "| variant | success % | held-out MSE |",
+                  "| --- | --- | --- |"]
+        for name, c in rows.items():
+            mse = "" if c is None or c["val_mse_nfe1"] is None else f"{c['val_mse_nfe1']:.5f}"
+            lines.append(f"| {name} | {_fmt(c)} | {mse} |")
+    return "\n".join(lines)
+
+
+def plot(lad: dict, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = [c for c, _ in COLUMNS]
+    fig, ax = plt.subplots(figsize=(13, 4.2))
+    width = 0.8 / len(lad)
+    for i, (row_name, row) in enumerate(lad.items()):
+        xs = [j + (i - (len(lad) - 1) / 2) * width for j in range(len(cols))]
+        ys = [row[c]["success_pct"] if row[c] else 0.0 for c in cols]
+        bars = ax.bar(xs, ys, width, label=row_name)
+        for x, c in zip(xs, (row[c] for c in cols)):
+            if c is None:
+                ax.text(x, 1, "n/r", ha="center", va="bottom", fontsize=6, rotation=90)
+        del bars
+    paper = PAPER["KoopmanFlow"]
+    ax.scatter([j for j, c in enumerate(cols) if c in paper], [paper[c] for c in cols if c in paper], marker="_", s=300,
+               color="black", label="paper: KoopmanFlow (another simulator)")
+    ax.set_xticks(range(len(cols)), [c.replace(" ", "\n", 1) for c in cols], fontsize=7)
+    ax.set_ylabel("success % (50 episodes)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, 1.15))
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--results", default="results")
+    ap.add_argument("--png", default="docs/ladder.png")
+    ap.add_argument("--json", default="results/ladder_summary.json")
+    a = ap.parse_args(argv)
+    results = Path(a.results)
+    lad, abl = ladder(results), ablations(results)
+    print(markdown(lad, abl))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "paper": PAPER}, indent=1) + "\n")
+    if a.png:
+        plot(lad, Path(a.png))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+#!/usr/bin/env bash
+# Ablations of KoopmanFlow on one task, one training seed, the ladder's budget (steps x batch) and
+# evaluation (kf-eval, 50 episodes from seed 100000, NFE 1, the run's last checkpoint):
+#   full          the default (the ladder's KoopmanFlow cell: its run is reused when present)
+#   no_dec        lambda_dec = 0 (no L_decoupled)
+#   mlp_readout   the HKFFN replaced by an MLP readout of similar size
+#   no_reg        without L_reg
+#   no_ct         without L_CT (the CT slice trains as FM)
+#   dmd_advance   the DMD readout K_loc z_tau (the paper's literal form)
+#   dmd_identity  no DMD (K_loc = I)
+# and the NFE sweep 2, 5, 10 of the full run (NFE 1 is its own row). Runs in runs/ablation/<task>-<variant>, results in
+# results/ablation/<task>-<variant>.json (nfe<K> for the sweep). Resumable: finished stages are skipped.
+#   TASK=metaworld-lever-pull STEPS=1500 scripts/ablations.sh
+#   TASK=dexart-laptop STEPS=4000 SET="model.alpha=0.8 train.state_noise=0.15" scripts/ablations.sh
+set -euo pipefail
+BIN=${BIN:-.venv/bin}
+export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false
+TASK=${TASK:-metaworld-lever-pull}
+STEPS=${STEPS:-1500}
+EPISODES=${EPISODES:-50}
+CONFIG=${CONFIG:-small}
+SET=${SET:-"model.alpha=0.8"}
+VARIANTS=${VARIANTS:-"full no_dec mlp_readout no_reg no_ct dmd_advance dmd_identity"}
+NFES=${NFES:-"2 5 10"}  # NFE 1 is the full row itself
+NICE=${NICE:-nice -n 5}
+data=data/${TASK#metaworld-}.zarr
+[ -d "$data" ] || { echo "no demonstrations at $data: run scripts/ladder.sh for $TASK first (it collects them)"; exit 2; }
+mkdir -p runs/ablation results/ablation
+inst=(); case "$TASK" in dexart-*) inst=(--instances seen) ;; esac
+
+stage() {  # stage NAME CMD...: run and print its wall time
+  local name=$1; shift
+  local t0=$(date +%s)
+  echo "== $name"
+  "$@"
+  echo "   $name: $(( $(date +%s) - t0 )) s"
+}
+variant_args() {  # the config and --set flags of a variant
+  case "$1" in
+    full) echo "$CONFIG" ;;
+    no_dec) echo "$CONFIG --set train.lambda_dec=0" ;;
+    mlp_readout) echo "$CONFIG:mlp_readout" ;;
+    no_reg) echo "$CONFIG --set train.use_reg=false" ;;
+    no_ct) echo "$CONFIG --set train.use_ct=false" ;;
+    dmd_advance) echo "$CONFIG --set model.dmd_step=advance" ;;
+    dmd_identity) echo "$CONFIG --set model.dmd_step=identity" ;;
+    *) echo "unknown variant $1" >&2; exit 2 ;;
+  esac
+}
+
+for v in $VARIANTS; do
+  run=runs/ablation/$TASK-$v
+  if [ "$v" = full ] && [ -f "runs/ladder/$TASK-koopmanflow/done" ] && [ ! -e "$run" ]; then
+    ln -s "../ladder/$TASK-koopmanflow" "$run"  # the ladder's cell is the full model at this budget
+  fi
+  read -r cfg extra <<< "$(variant_args "$v")"
+  sets=(); for s in $SET; do sets+=(--set "$s"); done
+  # shellcheck disable=SC2206
+  extra_args=($extra)
+  if [ ! -f "$run/done" ]; then
+    stage "train $TASK $v" $NICE "$BIN/kf-train" --data "$data" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
+      "${extra_args[@]}" --name "$TASK-$v" --out "$run" --no-progress
+    touch "$run/done"
+  fi
+  out=results/ablation/$TASK-$v.json
+  [ -f "$out" ] || stage "eval $TASK $v" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$TASK" --episodes "$EPISODES" \
+    "${inst[@]}" --json "$out" --no-progress
+done
+for k in $NFES; do
+  out=results/ablation/$TASK-full-nfe$k.json
+  [ -f "$out" ] || stage "eval $TASK full NFE $k" $NICE "$BIN/kf-eval" --ckpt "runs/ablation/$TASK-full" --env "$TASK" \
+    --episodes "$EPISODES" --nfe "$k" "${inst[@]}" --json "$out" --no-progress
+done
+echo "ablations done: results/ablation/"

@@ -1,0 +1,48 @@
+"""bench/ladder_report.py: the ladder's and the ablations' tables and plot from kf-eval's JSON files,
+and the ladder scripts parse."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+import ladder_report  # noqa: E402
+
+
+def _result(path: Path, successes: int, n: int = 50, nfe: int = 1, mse: float = 0.001) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"successes": successes, "success_rate": successes / n, "episodes": n, "nfe": nfe,
+                                "checkpoint": {"training": {"steps": 1500, "val_mse_nfe1": mse}},
+                                "per_episode": [{"seed": 100000 + i, "success": i < successes} for i in range(n)]}))
+
+
+def test_tables_and_plot_from_the_result_files(tmp_path):
+    res = tmp_path / "results"
+    for i, t in enumerate(ladder_report.METAWORLD):
+        _result(res / "ladder" / f"metaworld-{t}-koopmanflow.json", 40 + i)
+    _result(res / "ladder" / "dexart-laptop-cfm-seen.json", 41)
+    _result(res / "ablation" / "metaworld-lever-pull-full.json", 45)
+    _result(res / "ablation" / "metaworld-lever-pull-no_reg.json", 30, mse=0.0005)
+    _result(res / "ablation" / "metaworld-lever-pull-full-nfe5.json", 47, nfe=5)
+    png, js = tmp_path / "ladder.png", tmp_path / "summary.json"
+    assert ladder_report.main(["--results", str(res), "--png", str(png), "--json", str(js)]) == 0
+    summary = json.loads(js.read_text())
+    kf = summary["ladder"]["KoopmanFlow NFE 1"]
+    assert kf["drawer-open"]["success_pct"] == 80.0 and kf["lever-pull"]["success_pct"] == 90.0
+    assert kf["dexart-laptop seen"] is None  # no file: not run
+    assert summary["ladder"]["cfm NFE 1"]["dexart-laptop seen"]["successes"] == 41
+    abl = summary["ablations"]["metaworld-lever-pull"]
+    assert abl["without L_reg"]["success_pct"] == 60.0 and abl["KoopmanFlow NFE 5"]["success_pct"] == 94.0
+    assert abl["without L_CT"] is None
+    md = ladder_report.markdown(ladder_report.ladder(res), ladder_report.ablations(res))
+    assert "| KoopmanFlow NFE 1 | 80 | 82 | 84 | 86 | 88 | 90 | not run |" in md
+    assert "| 85.0 |" in md  # the MetaWorld mean of the six cells
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_ladder_scripts_parse():
+    for s in ("scripts/ladder.sh", "scripts/ablations.sh"):
+        assert subprocess.run(["bash", "-n", str(ROOT / s)]).returncode == 0, s
