@@ -98,6 +98,31 @@ def markdown(lad: dict, abl: dict) -> str:
     return "\n".join(lines)
 
 
+def _pair(row: dict, a: str, b: str) -> str:
+    if row[a] is None and row[b] is None:
+        return "not run"
+    return f"{_fmt(row[a])} / {_fmt(row[b])}"
+
+
+def markdown_compact(lad: dict) -> str:
+    """The README's table: MetaWorld as the mean of its six tasks, seen / unseen in one cell."""
+    lines = ["| method (NFE) | MetaWorld, 6 tasks (mean) | dexart-laptop seen / unseen | dexart-bucket seen / unseen | adroit-door |",
+             "| --- | --- | --- | --- | --- |"]
+    for row_name, row in lad.items():
+        mw = _mean_metaworld(row)
+        done = sum(row[t] is not None for t in METAWORLD)
+        if mw == "-" and done:
+            mw = f"{done} of 6 run"
+        elif mw == "-":
+            mw = "not run"
+        lines.append(f"| {row_name} | {mw} | {_pair(row, 'dexart-laptop seen', 'dexart-laptop unseen')} | "
+                     f"{_pair(row, 'dexart-bucket seen', 'dexart-bucket unseen')} | {_fmt(row['adroit-door'])} |")
+    paper = PAPER["KoopmanFlow"]
+    lines.append(f"| paper: KoopmanFlow (1) | {sum(paper[t] for t in METAWORLD) / len(METAWORLD):.1f} | "
+                 f"{paper['dexart-laptop seen']:g} | {paper['dexart-bucket seen']:g} | {paper['adroit-door']:g} |")
+    return "\n".join(lines)
+
+
 def plot(lad: dict, png: Path) -> None:
     import matplotlib
 
@@ -136,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     results = Path(a.results)
     lad, abl = ladder(results), ablations(results)
     print(markdown(lad, abl))
+    print()
+    print(markdown_compact(lad))
     if a.json:
         Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "paper": PAPER}, indent=1) + "\n")
     if a.png:

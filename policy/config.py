@@ -143,6 +143,10 @@ class TrainConfig:
     cross_at_end: str = "skip"
     """skip: L_inv_cross, L_temp_diff and L_change_rate leave out the CT samples with t' = 1, where the
     teacher's velocity E[X_1 - X_0 | X_1] = X_1 is not the flow's X_1 - X_0 (ours) | keep: all samples."""
+    teacher: str = "ema"
+    """the network behind the CT target, L_decoupled and L_reg: ema (the paper's v_ema, the EMA weights
+    the checkpoint also stores) | online (the student's own current weights without gradient, as
+    improved consistency training uses: no lag behind the student; the checkpoint is still the EMA)."""
     ema_max_decay: float = 0.9999
     ema_power: float = 0.75
     """EMA decay = min(ema_max_decay, 1 - (1 + step)^-ema_power) (ManiFlow's schedule)."""
@@ -177,6 +181,8 @@ class TrainConfig:
             raise ConfigError(f"teacher_dt must be 'same' or 'zero', got {self.teacher_dt!r}")
         if self.anchor_dt not in ("same", "zero"):
             raise ConfigError(f"anchor_dt must be 'same' or 'zero', got {self.anchor_dt!r}")
+        if self.teacher not in ("ema", "online"):
+            raise ConfigError(f"teacher must be 'ema' or 'online', got {self.teacher!r}")
         if self.cross_at_end not in ("skip", "keep"):
             raise ConfigError(f"cross_at_end must be 'skip' or 'keep', got {self.cross_at_end!r}")
         if self.fm_t_dist not in ("uniform", "beta"):

@@ -18,6 +18,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,7 +59,10 @@ class _Compiled:
 
         def call(*args, **kwargs):
             try:
-                return state["fn"](*args, **kwargs)
+                with warnings.catch_warnings():  # inductor's own deprecation and fallback notices, once per compile
+                    warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\._inductor")
+                    warnings.filterwarnings("ignore", message=r".*does not support code generation for complex")
+                    return state["fn"](*args, **kwargs)
             except Exception as e:  # noqa: BLE001 - only the compiler's failure falls back (see above)
                 if state["fn"] is fn:
                     raise
@@ -162,7 +166,8 @@ def train_step(loss_mod: nn.Module, model: KoopmanFlowNet, ema: EMA, opt: torch.
             obs["agent_pos"] = obs["agent_pos"] + tc.state_noise * noise
         if device != "cpu":
             gen = torch.Generator(device=device).manual_seed(int(rng.integers(2**62)))
-    total, parts = loss_mod(ema.model, obs, x1, tc, gen)
+    teacher = ema.model if tc.teacher == "ema" else model  # online: the student itself, under no_grad in the loss
+    total, parts = loss_mod(teacher, obs, x1, tc, gen)
     with record_function("kf/backward"):
         opt.zero_grad(set_to_none=True)
         total.backward()

@@ -63,6 +63,10 @@ for v in $VARIANTS; do
     touch "$run/done"
   fi
   out=results/ablation/$TASK-$v.json
+  ladder_out=results/ladder/$TASK-koopmanflow.json; case "$TASK" in dexart-*) ladder_out=results/ladder/$TASK-koopmanflow-seen.json ;; esac
+  if [ "$v" = full ] && [ -L "$run" ] && [ -f "$ladder_out" ] && [ ! -f "$out" ]; then
+    cp "$ladder_out" "$out"  # the ladder's evaluation of the same checkpoint with the same seeds
+  fi
   [ -f "$out" ] || stage "eval $TASK $v" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$TASK" --episodes "$EPISODES" \
     "${inst[@]}" --json "$out" --no-progress
 done

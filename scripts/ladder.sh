@@ -19,6 +19,7 @@ EPISODES=${EPISODES:-50}
 SET=${SET:-"model.alpha=0.8"}                           # every task (docs/model.md: T = 4 needs alpha 0.8)
 SET_DEXART=${SET_DEXART:-"train.state_noise=0.15"}      # dexart's absolute base targets (docs/training.md)
 NICE=${NICE:-nice -n 5}
+TRAIN_ARGS=${TRAIN_ARGS:-}                              # more kf-train flags, e.g. "--keep-every 1000"
 mkdir -p data runs/ladder results/ladder
 
 demos_for() {  # the paper's demonstration counts: 10 for MetaWorld and Adroit, 100 for DexArt
@@ -48,7 +49,7 @@ for task in $TASKS; do
     trap 'rmdir "$run.lock" 2>/dev/null' EXIT
     if [ ! -f "$run/done" ]; then
       stage "train $task $method" $NICE "$BIN/kf-train" --data "$data" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
-        --name "$task-$method" --out "$run" --no-progress
+        --name "$task-$method" --out "$run" --no-progress $TRAIN_ARGS
       touch "$run/done"
     fi
     insts=seen; case "$task" in dexart-*) insts="seen unseen" ;; esac

@@ -40,6 +40,9 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
     md = ladder_report.markdown(ladder_report.ladder(res), ladder_report.ablations(res))
     assert "| KoopmanFlow NFE 1 | 80 | 82 | 84 | 86 | 88 | 90 | not run |" in md
     assert "| 85.0 |" in md  # the MetaWorld mean of the six cells
+    compact = ladder_report.markdown_compact(ladder_report.ladder(res))
+    assert "| KoopmanFlow NFE 1 | 85.0 | not run | not run | not run |" in compact
+    assert "| cfm NFE 1 | not run | 82 / not run |" in compact
     assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -106,3 +106,33 @@ def test_warns_when_the_mask_leaves_the_variant_branch_idle(data, tmp_path, caps
           overrides=kw["overrides"] + ["model.alpha=1.0"])
     err = capsys.readouterr().err
     assert "frequency mask keeps every bin" in err and "alpha=1.0" in err
+
+
+def test_the_online_teacher_is_the_student_without_gradient(data, tmp_path):
+    import copy
+
+    import torch
+
+    from koopmanflow.policy.config import get_preset
+    from koopmanflow.policy.losses import fused_loss
+    from koopmanflow.policy.model import KoopmanFlowNet
+
+    p = get_preset("tiny")
+    torch.manual_seed(0)
+    model = KoopmanFlowNet(p.model, {"agent_pos": {"shape": [5]}}, 3).train()
+    for m in model.modules():  # after the mask's warm-up, so the teacher's calls change no statistics
+        if hasattr(m, "freeze") and hasattr(m, "frozen"):
+            m.freeze()
+    obs, x1 = {"agent_pos": torch.randn(16, 2, 5)}, torch.randn(16, 4, 3).clamp(-1, 1)
+    grads = []
+    for teacher in (model, copy.deepcopy(model).requires_grad_(False)):
+        model.zero_grad()
+        total, parts = fused_loss(model, teacher, obs, x1, p.train, torch.Generator().manual_seed(1))
+        total.backward()
+        grads.append([q.grad.clone() for q in model.parameters() if q.grad is not None])
+        assert {"ct", "ct_inv", "var_flow", "inv_cross"} <= set(parts)
+    for a, b in zip(*grads):  # the same gradient as a frozen copy: nothing flows through the teacher
+        torch.testing.assert_close(a, b)
+    h = train(data, "tiny", tmp_path / "online", steps=4, progress=False,
+              overrides=["train.batch_size=16", "train.teacher=online", "train.log_every=2"])
+    assert h["run"]["train"]["teacher"] == "online" and "ct" in h["train"][-1]
