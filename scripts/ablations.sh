@@ -21,7 +21,7 @@ EPISODES=${EPISODES:-50}
 CONFIG=${CONFIG:-small}
 SET=${SET:-"model.alpha=0.8"}
 VARIANTS=${VARIANTS:-"full no_dec mlp_readout no_reg no_ct dmd_advance dmd_identity"}
-NFES=${NFES:-"2 5 10"}  # NFE 1 is the full row itself
+NFES=${NFES-"2 5 10"}  # NFE 1 is the full row itself
 NICE=${NICE:-nice -n 5}
 data=data/${TASK#metaworld-}.zarr
 [ -d "$data" ] || { echo "no demonstrations at $data: run scripts/ladder.sh for $TASK first (it collects them)"; exit 2; }
