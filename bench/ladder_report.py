@@ -135,11 +135,10 @@ def plot(lad: dict, png: Path) -> None:
     for i, (row_name, row) in enumerate(lad.items()):
         xs = [j + (i - (len(lad) - 1) / 2) * width for j in range(len(cols))]
         ys = [row[c]["success_pct"] if row[c] else 0.0 for c in cols]
-        bars = ax.bar(xs, ys, width, label=row_name)
+        ax.bar(xs, ys, width, label=row_name)
         for x, c in zip(xs, (row[c] for c in cols)):
             if c is None:
                 ax.text(x, 1, "n/r", ha="center", va="bottom", fontsize=6, rotation=90)
-        del bars
     paper = PAPER["KoopmanFlow"]
     ax.scatter([j for j, c in enumerate(cols) if c in paper], [paper[c] for c in cols if c in paper], marker="_", s=300,
                color="black", label="paper: KoopmanFlow (another simulator)")

@@ -73,9 +73,7 @@ class Variant:
         self.sampler = SequenceSampler(buf, np.arange(buf.n_episodes), mc.n_obs_steps, mc.horizon)
         self.norm = Normalizer.fit({k: v[::10] for k, v in buf.data.items()})
         self.model = KoopmanFlowNet(mc, buf.obs_spec(), buf.action_dim).train().set_training_shortcuts(shortcuts)
-        for m in self.model.modules():  # the steady state of a run: the frequency mask frozen after its warm-up
-            if hasattr(m, "freeze") and hasattr(m, "frozen"):
-                m.freeze()
+        self.model.freeze_frequency_masks()  # the steady state of a run: the mask frozen after its warm-up
         self.ema = EMA(self.model, self.tc.ema_max_decay, self.tc.ema_power)
         self.opt = make_optimizer(self.model, self.tc)
         self.loss_mod = LossModule(self.model, compiled=compiled)

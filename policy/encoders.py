@@ -64,12 +64,12 @@ class PointCloudEncoder(nn.Module):
         # pc: (B, S, N, 3) -> global (B, S, out), tokens (B, S * K, out)
         idx = self._token_index(pc.shape[2], pc.device)
         C = self.token_proj.in_features
-        if not (torch.is_grad_enabled() and self.selected_backward) or pc.shape[2] <= C + len(idx):
-            if torch.is_grad_enabled() or not self.selected_backward:
-                f = self.mlp(pc)
-                pooled, tok_f = f.amax(dim=2), f[:, :, idx]
-            else:  # no autograd (the teacher, inference): the per-point MLP in cache-sized chunks
-                pooled, tok_f = self._chunked(pc, lambda f: (f.amax(dim=2), f[:, :, idx]))
+        grad = torch.is_grad_enabled()
+        if not grad and self.selected_backward:  # the teacher, inference: the per-point MLP in cache-sized chunks
+            pooled, tok_f = self._chunked(pc, lambda f: (f.amax(dim=2), f[:, :, idx]))
+        elif not (grad and self.selected_backward) or pc.shape[2] <= C + len(idx):  # the plain pass
+            f = self.mlp(pc)
+            pooled, tok_f = f.amax(dim=2), f[:, :, idx]
         else:
             with torch.no_grad():  # the point that wins each channel, (B, S, C)
                 win = self._chunked(pc, lambda f: (f.argmax(dim=2),))[0]

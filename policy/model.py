@@ -95,6 +95,13 @@ class KoopmanFlowNet(nn.Module):
             return None
         return [bool(b) for b in self.readout.filter.mask.tolist()]
 
+    def freeze_frequency_masks(self) -> list:
+        """Freeze every HKFFN filter's frequency mask (the end of its warm-up); returns the filters."""
+        filters = [m for m in self.modules() if hasattr(m, "freeze") and hasattr(m, "frozen")]
+        for f in filters:
+            f.freeze()
+        return filters
+
     def set_training_shortcuts(self, on: bool) -> "KoopmanFlowNet":
         """Turn the exact training rearrangements on (default) or off: the point-cloud encoder's
         selected-point backward and the value-last cross-attention. Either way the values and gradients

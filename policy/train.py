@@ -262,13 +262,11 @@ def _resume(out: Path, model, ema: EMA, opt, run_cfg: dict, history: dict, norm:
 
 def _freeze_masks(model, alpha_warn: bool) -> None:
     """End of the frequency mask's warm-up: freeze every HKFFN filter (warn when a mask keeps every bin)."""
-    for m in model.modules():
-        if hasattr(m, "freeze") and hasattr(m, "frozen"):
-            m.freeze()
-            if alpha_warn and bool(m.mask.all()):
-                print(f"kf-train: warning: the frequency mask keeps every bin ({m.mask.numel()} of "
-                      f"{m.mask.numel()}) at alpha={m.alpha}: X_var = 0, so the variant branch is idle "
-                      "(v_var is constant); lower model.alpha or use a longer horizon", file=sys.stderr)
+    for m in model.freeze_frequency_masks():
+        if alpha_warn and bool(m.mask.all()):
+            print(f"kf-train: warning: the frequency mask keeps every bin ({m.mask.numel()} of "
+                  f"{m.mask.numel()}) at alpha={m.alpha}: X_var = 0, so the variant branch is idle "
+                  "(v_var is constant); lower model.alpha or use a longer horizon", file=sys.stderr)
 
 
 def train(data: str | Path | list, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,

@@ -28,13 +28,8 @@ data=data/${TASK#metaworld-}.zarr
 mkdir -p runs/ablation results/ablation
 inst=(); case "$TASK" in dexart-*) inst=(--instances seen) ;; esac
 
-stage() {  # stage NAME CMD...: run and print its wall time
-  local name=$1; shift
-  local t0=$(date +%s)
-  echo "== $name"
-  "$@"
-  echo "   $name: $(( $(date +%s) - t0 )) s"
-}
+# shellcheck source=scripts/lib.sh
+source "$(dirname "$0")/lib.sh"  # stage
 variant_args() {  # the config and --set flags of a variant
   case "$1" in
     full) echo "$CONFIG" ;;

@@ -25,13 +25,8 @@ mkdir -p data runs/ladder results/ladder
 demos_for() {  # the paper's demonstration counts: 10 for MetaWorld and Adroit, 100 for DexArt
   case "$1" in dexart-*) echo 100 ;; *) echo 10 ;; esac
 }
-stage() {  # stage NAME CMD...: run and print its wall time
-  local name=$1; shift
-  local t0=$(date +%s)
-  echo "== $name"
-  "$@"
-  echo "   $name: $(( $(date +%s) - t0 )) s"
-}
+# shellcheck source=scripts/lib.sh
+source "$(dirname "$0")/lib.sh"  # stage
 
 for task in $TASKS; do
   data=data/${task#metaworld-}.zarr
@@ -46,7 +41,7 @@ for task in $TASKS; do
     if ! mkdir "$run.lock" 2>/dev/null; then  # another ladder.sh is on this cell
       echo "== skip $task $method: $run.lock is held by another ladder.sh"; continue
     fi
-    trap 'rmdir "$run.lock" 2>/dev/null' EXIT
+    trap 'rmdir "$run.lock" 2>/dev/null || true' EXIT
     if [ ! -f "$run/done" ]; then
       stage "train $task $method" $NICE "$BIN/kf-train" --data "$data" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
         --name "$task-$method" --out "$run" --no-progress $TRAIN_ARGS

@@ -120,9 +120,7 @@ def test_the_online_teacher_is_the_student_without_gradient(data, tmp_path):
     p = get_preset("tiny")
     torch.manual_seed(0)
     model = KoopmanFlowNet(p.model, {"agent_pos": {"shape": [5]}}, 3).train()
-    for m in model.modules():  # after the mask's warm-up, so the teacher's calls change no statistics
-        if hasattr(m, "freeze") and hasattr(m, "frozen"):
-            m.freeze()
+    model.freeze_frequency_masks()  # after the mask's warm-up, so the teacher's calls change no statistics
     obs, x1 = {"agent_pos": torch.randn(16, 2, 5)}, torch.randn(16, 4, 3).clamp(-1, 1)
     grads = []
     for teacher in (model, copy.deepcopy(model).requires_grad_(False)):

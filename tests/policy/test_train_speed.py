@@ -78,17 +78,23 @@ def test_value_last_cross_attention_matches_sdpa():
     _close(out[True][3], out[False][3])
 
 
-def test_fused_loss_with_and_without_shortcuts_agree():
+def _tiny_case(frozen: bool = True):
+    """A trained-looking tiny model (non-zero readouts and gates, so every path carries gradient), its
+    EMA teacher, a batch; with ``frozen`` the masks are frozen as after their warm-up."""
     p = get_preset("tiny")
     torch.manual_seed(2)
     model = KoopmanFlowNet(p.model, SPEC, 5).train()
-    # a trained-looking model: non-zero readouts and gates, so every path carries gradient
     with torch.no_grad():
         for prm in model.parameters():
             prm.add_(0.05 * torch.randn_like(prm))
-    teacher = EMA(model).model
+    if frozen:
+        model.freeze_frequency_masks()
     obs = {"agent_pos": torch.randn(16, 2, 7), "point_cloud": torch.rand(16, 2, 64, 3) * 2 - 1}
-    x1 = torch.randn(16, 4, 5).clamp(-1, 1)
+    return p, model, EMA(model).model, obs, torch.randn(16, 4, 5).clamp(-1, 1)
+
+
+def test_fused_loss_with_and_without_shortcuts_agree():
+    p, model, teacher, obs, x1 = _tiny_case(frozen=False)
     res = {}
     for on in (False, True):
         m = copy.deepcopy(model).set_training_shortcuts(on)
@@ -100,20 +106,6 @@ def test_fused_loss_with_and_without_shortcuts_agree():
     assert abs(res[True][0] - res[False][0]) < 1e-5 * abs(res[False][0])
     assert res[True][1].keys() == res[False][1].keys() and {"ct", "ct_inv", "var_flow"} <= set(res[True][1])
     _close(res[True][2], res[False][2], rtol=1e-3)
-
-
-def _tiny_case():
-    p = get_preset("tiny")
-    torch.manual_seed(2)
-    model = KoopmanFlowNet(p.model, SPEC, 5).train()
-    with torch.no_grad():
-        for prm in model.parameters():
-            prm.add_(0.05 * torch.randn_like(prm))
-    for m in model.modules():  # as after the mask's warm-up
-        if hasattr(m, "freeze") and hasattr(m, "frozen"):
-            m.freeze()
-    obs = {"agent_pos": torch.randn(16, 2, 7), "point_cloud": torch.rand(16, 2, 64, 3) * 2 - 1}
-    return p, model, EMA(model).model, obs, torch.randn(16, 4, 5).clamp(-1, 1)
 
 
 def test_the_compiled_training_step_gives_the_eager_loss_and_gradients():
