@@ -6,7 +6,10 @@ For each checkpoint: held-out chunks of the demonstrations (the validation episo
 training split), one NFE-1 sample each from fixed noise, and the error (normalised action units):
 its mean square, its power per RFFT bin along tau (bin 0 is the chunk's mean, the last the Nyquist
 bin; summed over action dims, averaged over chunks) beside the demonstrations' own power per bin
-around their chunk mean, and the five action dimensions with the largest error. For a run directory
+around their chunk mean, and the five action dimensions with the largest error; the same MSE on
+chunks of its training episodes (equal on both: the one-step map is fitted badly, not over-fitted);
+for a KoopmanFlow model the power per bin of v_inv and v_var at the one-step query (t = 0, dt = 1),
+which must cancel the noise X_0 there (power ~T per bin per action dim). For a run directory
 also its settings that differ from its preset and its held-out NFE-1 MSE curve (losses.json). A sample whose error
 power in the high bins is far above the data's own is jagged where the demonstrations are smooth.
 """
@@ -33,14 +36,35 @@ def spectrum(ckpt: str, data: str, n: int) -> dict:
     norm = Normalizer.from_dict(cfg["normalizer"])
     seed = int((cfg.get("training") or {}).get("seed", 0))
     buf = load_replay_buffers(data, list(cfg["obs_spec"]))
-    _, val = split_episodes(buf.n_episodes, 0.05, seed)
-    va = SequenceSampler(buf, val, model.cfg.n_obs_steps, model.cfg.horizon)
-    batch = va.get(np.random.default_rng(0).integers(0, len(va), min(n, len(va))))
-    obs = {k: norm.normalize(k, torch.from_numpy(v).float()) for k, v in batch.items() if k != "action"}
-    x1 = norm.normalize("action", torch.from_numpy(batch["action"]).float())
-    x0 = torch.randn(x1.shape, generator=torch.Generator().manual_seed(0))
-    err = sample(model, obs, x0, 1)["actions"] - x1
+    train, val = split_episodes(buf.n_episodes, 0.05, seed)
+
+    def chunks(eps):
+        sa = SequenceSampler(buf, eps, model.cfg.n_obs_steps, model.cfg.horizon)
+        batch = sa.get(np.random.default_rng(0).integers(0, len(sa), min(n, len(sa))))
+        obs = {k: norm.normalize(k, torch.from_numpy(v).float()) for k, v in batch.items() if k != "action"}
+        x1 = norm.normalize("action", torch.from_numpy(batch["action"]).float())
+        return obs, x1, torch.randn(x1.shape, generator=torch.Generator().manual_seed(0))
+
+    obs, x1, x0 = chunks(val)
+    out = sample(model, obs, x0, 1)
+    err = out["actions"] - x1
     power = lambda x: torch.fft.rfft(x, dim=1).abs().pow(2).sum(-1).mean(0) / x.shape[1]  # noqa: E731
+    branches = {}
+    if model.has_hkffn:  # the one-step query's two sub-velocities (unfolded: the training-time maps)
+        model.train(False)
+        for m in model.modules():
+            if hasattr(m, "unfold"):
+                m.unfold()
+        with torch.no_grad():
+            c, tok = model.encode_obs(obs)
+            B = x0.shape[0]
+            o = model.velocity(x0, torch.zeros(B), torch.ones(B), c, tok)
+        branches = {"v_inv_power_per_bin": [round(float(v), 5) for v in power(o.v_inv)],
+                    "v_var_power_per_bin": [round(float(v), 5) for v in power(o.v_var)],
+                    "noise_power_per_bin": [round(float(v), 5) for v in power(x0)],
+                    "frequency_mask": model.frequency_mask()}
+    tobs, tx1, tx0 = chunks(train)
+    train_mse = float((sample(model, tobs, tx0, 1)["actions"] - tx1).pow(2).mean())
     per_dim = err.pow(2).mean(dim=(0, 1))
     top = torch.topk(per_dim, 5)
     run = {}
@@ -56,10 +80,10 @@ def spectrum(ckpt: str, data: str, n: int) -> dict:
         run = {"config": rc.get("config"), "set": changed,
                "val_mse_nfe1": [[v["step"], round(v["val_mse_nfe1"], 6)] for v in hist.get("val", [])]}
     return {"method": model.cfg.method, "steps": (cfg.get("training") or {}).get("steps"), **run,
-            "mse": round(float(err.pow(2).mean()), 6),
+            "mse": round(float(err.pow(2).mean()), 6), "train_mse": round(train_mse, 6),
             "error_power_per_bin": [round(float(v), 6) for v in power(err)],
             "data_power_per_bin": [round(float(v), 6) for v in power(x1 - x1.mean(1, keepdim=True))],
-            "worst_dims": {int(i): round(float(v), 6) for v, i in zip(top.values, top.indices)}}
+            "worst_dims": {int(i): round(float(v), 6) for v, i in zip(top.values, top.indices)}, **branches}
 
 
 def main() -> int:

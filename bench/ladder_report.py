@@ -2,8 +2,10 @@
 
     python bench/ladder_report.py [--results results] [--png docs/ladder.png] [--json results/ladder_summary.json]
 
-Reads ``results/ladder/<task>-<method>[-seen|-unseen].json`` (scripts/ladder.sh) and
-``results/ablation/<task>-<variant>[-nfe<K>].json`` (scripts/ablations.sh); prints the two tables as
+Reads ``results/ladder/<task>-<method>[-seen|-unseen].json`` (scripts/ladder.sh; method
+``koopmanflow-dec05``: KoopmanFlow trained with L_decoupled at the paper's lambda_dec 0.5, the earlier
+default) and ``results/ablation/<task>-<variant>[-nfe<K>].json`` (scripts/ablations.sh; the set
+``<task>-dec05-<variant>.json`` holds the ablations run around that earlier default); prints the tables as
 Markdown (success % over the episodes of each cell, the paper's figures beside them), writes their
 numbers with the file behind each cell to ``--json`` and a bar plot of the ladder to ``--png``.
 A cell without its file is "not run". Nothing here trains or evaluates.
@@ -16,7 +18,8 @@ import json
 import sys
 from pathlib import Path
 
-METHODS = (("koopmanflow", "KoopmanFlow", 1), ("cfm", "cfm", 1), ("fm", "fm", 10))
+METHODS = (("koopmanflow", "KoopmanFlow", 1), ("koopmanflow-dec05", "KoopmanFlow + L_decoupled (lambda_dec 0.5)", 1),
+           ("cfm", "cfm", 1), ("fm", "fm", 10))
 METAWORLD = ("drawer-open", "door-open", "button-press-topdown", "plate-slide", "window-open", "lever-pull")
 # columns: (label, file stem under results/ladder/)
 COLUMNS = [*((t, f"metaworld-{t}") for t in METAWORLD),
@@ -30,9 +33,13 @@ PAPER = {"KoopmanFlow": {"drawer-open": 100, "door-open": 100, "button-press-top
                          "adroit-door": 86.3},
          "other": {"dexart-laptop seen": ("ManiFlow", 93.0), "dexart-bucket seen": ("ManiFlow", 35.3),
                    "adroit-door": ("DP3", 76.7)}}
-ABLATIONS = (("full", "KoopmanFlow (default)"), ("no_dec", "lambda_dec = 0"), ("mlp_readout", "HKFFN -> MLP readout"),
-             ("no_reg", "without L_reg"), ("no_ct", "without L_CT"), ("dmd_advance", "DMD readout `advance`"),
-             ("dmd_identity", "no DMD (K_loc = I)"))
+ABLATIONS = (("full", "KoopmanFlow (default)"), ("dec", "with L_decoupled (lambda_dec 0.5, the paper)"),
+             ("mlp_readout", "HKFFN -> MLP readout"), ("no_reg", "without L_reg"), ("no_ct", "without L_CT"),
+             ("dmd_advance", "DMD readout `advance`"), ("dmd_identity", "no DMD (K_loc = I)"))
+# the ablations run around the earlier default (L_decoupled on at 0.5): files <task>-dec05-<variant>.json
+ABLATIONS_DEC05 = (("full", "KoopmanFlow with L_decoupled (0.5)"), ("no_dec", "lambda_dec = 0"),
+                   ("no_reg", "without L_reg"), ("dmd_advance", "DMD readout `advance`"),
+                   ("dmd_identity", "no DMD (K_loc = I)"))
 
 
 def _cell(path: Path) -> dict | None:
@@ -57,13 +64,21 @@ def ladder(results: Path) -> dict:
 
 
 def ablations(results: Path) -> dict:
-    tasks = sorted({p.name.rsplit("-full", 1)[0] for p in (results / "ablation").glob("*-full.json")})
+    """{set name: rows} per task: ``<task>`` (around today's default) and ``<task>, with L_decoupled``
+    (around the earlier default). The default's "with L_decoupled" row is that set's "full" cell
+    when it has no file of its own (the same configuration)."""
+    tasks = sorted({p.name.rsplit("-full", 1)[0].removesuffix("-dec05")
+                    for p in (results / "ablation").glob("*-full.json")})
     out = {}
     for task in tasks:
-        rows = {label: _cell(results / "ablation" / f"{task}-{v}.json") for v, label in ABLATIONS}
-        for k in (2, 5, 10):
-            rows[f"KoopmanFlow NFE {k}"] = _cell(results / "ablation" / f"{task}-full-nfe{k}.json")
-        out[task] = rows
+        for prefix, table, name in (("", ABLATIONS, task), ("dec05-", ABLATIONS_DEC05, f"{task}, with L_decoupled")):
+            rows = {label: _cell(results / "ablation" / f"{task}-{prefix}{v}.json") for v, label in table}
+            if not prefix and rows[ABLATIONS[1][1]] is None:
+                rows[ABLATIONS[1][1]] = _cell(results / "ablation" / f"{task}-dec05-full.json")
+            for k in (2, 5, 10):
+                rows[f"KoopmanFlow NFE {k}"] = _cell(results / "ablation" / f"{task}-{prefix}full-nfe{k}.json")
+            if any(c is not None for c in rows.values()):
+                out[name] = rows
     return out
 
 

@@ -131,6 +131,8 @@ class TrainConfig:
     """weight of the optional Koopman reconstruction loss (ours)."""
     use_ct: bool = True
     use_decoupled: bool = True
+    dec_terms: tuple[str, ...] = ("ct_inv", "inv_cross", "var_flow")
+    """the terms of L_decoupled that are on (all three: Eq. 8; fewer: the per-term ablation)."""
     use_reg: bool = True
     fm_t_dist: str = "uniform"
     """t for the FM part: uniform (paper Alg. E.1) | beta (ManiFlow: Beta(1, 1.5) * 0.999)."""
@@ -143,6 +145,12 @@ class TrainConfig:
     cross_at_end: str = "skip"
     """skip: L_inv_cross, L_temp_diff and L_change_rate leave out the CT samples with t' = 1, where the
     teacher's velocity E[X_1 - X_0 | X_1] = X_1 is not the flow's X_1 - X_0 (ours) | keep: all samples."""
+    cross_step: float = 0.0
+    """Delta t of L_inv_cross, L_temp_diff and L_change_rate (the terms against the teacher at a later
+    flow time; the paper: "consecutive diffusion steps", without a distribution): 0 uses the CT
+    sample's own dt ~ U(0, 1) | s > 0: one step t + s (ours). The raw teacher velocity at t' carries
+    the teacher's error in X_1 times 1 / (1 - t'), which the CT target cancels by its factor (1 - t')
+    and these terms do not."""
     teacher: str = "ema"
     """the network behind the CT target, L_decoupled and L_reg: ema (the paper's v_ema, the EMA weights
     the checkpoint also stores) | online (the student's own current weights without gradient, as
@@ -185,6 +193,10 @@ class TrainConfig:
             raise ConfigError(f"teacher must be 'ema' or 'online', got {self.teacher!r}")
         if self.cross_at_end not in ("skip", "keep"):
             raise ConfigError(f"cross_at_end must be 'skip' or 'keep', got {self.cross_at_end!r}")
+        if not set(self.dec_terms) <= {"ct_inv", "inv_cross", "var_flow"}:
+            raise ConfigError(f"dec_terms must be among ct_inv, inv_cross, var_flow, got {self.dec_terms!r}")
+        if not 0.0 <= self.cross_step < 1.0:
+            raise ConfigError(f"cross_step must be in [0, 1), got {self.cross_step}")
         if self.fm_t_dist not in ("uniform", "beta"):
             raise ConfigError(f"fm_t_dist must be 'uniform' or 'beta', got {self.fm_t_dist!r}")
         if self.state_noise < 0:
@@ -212,7 +224,12 @@ def _preset(name: str) -> Preset:
         return Preset(
             ModelConfig(d_model=128, n_layers=4, n_heads=4, state_hidden=128, pc_hidden=(32, 64), pc_num_tokens=32,
                         koopman_dim=128, dynamic_dim=128),
-            TrainConfig(batch_size=128, steps=2500, lr=5e-4, warmup_steps=100, ckpt_every=250, compile=True),
+            # L_decoupled off at this budget (ours, chosen on held-out NFE-1 MSE: on the laptop demos at
+            # 2000 x 128 it doubles it, 0.00092 against 0.00042, and each of its terms alone costs as
+            # much; results/diag_fit_gap.json); ``--set train.use_decoupled=true`` for the paper's
+            # lambda_dec = 0.5, which the ``paper`` preset keeps
+            TrainConfig(batch_size=128, steps=2500, lr=5e-4, warmup_steps=100, ckpt_every=250, compile=True,
+                        use_decoupled=False),
         )
     if name == "small-h16":
         p = _preset("small")

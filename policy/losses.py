@@ -20,6 +20,9 @@ The terms against the teacher at t' (L_inv_cross, L_temp_diff, L_change_rate) ar
 samples with t' < 1 (``train.cross_at_end = "skip"``, ours): at t' = 1 the flow's velocity is
 E[X_1 - X_0 | X_1] = X_1, which would pull the one-step jump (t = 0, dt = 1, where NFE 1 samples)
 toward X_1 instead of X_1 - X_0; ``"keep"`` averages over all of them.
+The terms against the teacher at a later flow time (L_inv_cross, L_temp_diff, L_change_rate) use t' by
+default; with ``train.cross_step = s > 0`` (ours) they use one step t + s instead ("consecutive
+diffusion steps"), from a third teacher evaluation at X_{t+s} (the same X_0 and X_1).
 The model is conditioned on dt as its event variable: FM samples get dt = 0, CT samples their dt.
 The EMA teacher (in v_target, L_decoupled and L_reg) sees dt = 0 by default (``train.teacher_dt =
 "zero"``: the instantaneous flow field, as the paper writes v_ema(X_t', t') without dt); with
@@ -92,12 +95,12 @@ def _take(obs: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]:
     return {k: v[sl] for k, v in obs.items()}
 
 
-def _halves(out, n: int):
-    """Split a VelocityOut of a doubled batch into its first and second n samples."""
+def _split(out, n: int, k: int) -> list:
+    """Split a VelocityOut of k stacked batches of n samples into its k parts."""
     def part(sl):
         return type(out)(*(None if f is None or f.dim() == 0 else f[sl] for f in
                            (out.v, out.v_inv, out.v_var, out.recon)))
-    return part(slice(0, n)), part(slice(n, 2 * n))
+    return [part(slice(i * n, (i + 1) * n)) for i in range(k)]
 
 
 def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, torch.Tensor], x1: torch.Tensor,
@@ -133,26 +136,45 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
             tc, ttok = teacher.encode_obs(_take(obs, slice(0, n_ct)))
             dt_te = dt_ct if cfg.teacher_dt == "same" else torch.zeros_like(dt_ct)
             dt_an = dt_ct if cfg.anchor_dt == "same" else torch.zeros_like(dt_ct)  # at the student's own point
-            if model.has_hkffn and cfg.use_decoupled and cfg.shortcuts:  # teacher at (X_t', t') and at (X_t, t): one batched call
-                both = teacher.velocity(torch.cat([x_t2, xt_c]), torch.cat([t2_ct, t_ct]), torch.cat([dt_te, dt_an]),
-                                        torch.cat([tc, tc]), torch.cat([ttok, ttok]))
-                te2, te1 = _halves(both, n_ct)
+            # the cross terms' later point: t' itself, or one step t + cross_step (then a third teacher call)
+            cross = model.has_hkffn and (cfg.use_decoupled or cfg.use_reg) and cfg.cross_step > 0
+            if cross:
+                t3_ct = torch.clamp(t_ct + cfg.cross_step, max=1.0)
+                x_t3 = interpolate(x0_c, x1_c, t3_ct)
+                dt_cr = torch.full_like(dt_ct, cfg.cross_step) if cfg.teacher_dt == "same" else torch.zeros_like(dt_ct)
+            anchor = model.has_hkffn and cfg.use_decoupled and bool({"ct_inv", "var_flow"} & set(cfg.dec_terms))
+            if cfg.shortcuts and (anchor or cross):  # the teacher's evaluations as one batched call
+                xs, ts, ds = [x_t2], [t2_ct], [dt_te]
+                if anchor:
+                    xs, ts, ds = xs + [xt_c], ts + [t_ct], ds + [dt_an]
+                if cross:
+                    xs, ts, ds = xs + [x_t3], ts + [t3_ct], ds + [dt_cr]
+                k = len(xs)
+                parts_te = _split(teacher.velocity(torch.cat(xs), torch.cat(ts), torch.cat(ds),
+                                                   torch.cat([tc] * k), torch.cat([ttok] * k)), n_ct, k)
+                te2 = parts_te[0]
+                te1 = parts_te[1] if anchor else None
+                te3 = parts_te[-1] if cross else te2
             else:
                 te2 = teacher.velocity(x_t2, t2_ct, dt_te, tc, ttok)
-                te1 = teacher.velocity(xt_c, t_ct, dt_an, tc, ttok) if (model.has_hkffn and cfg.use_decoupled) else None
+                te1 = teacher.velocity(xt_c, t_ct, dt_an, tc, ttok) if anchor else None
+                te3 = teacher.velocity(x_t3, t3_ct, dt_cr, tc, ttok) if cross else te2
             target = ct_target(xt_c, t_ct, x_t2, t2_ct, te2.v)
         parts["ct"] = F.mse_loss(out.v[:n_ct], target)
         if model.has_hkffn:
             v_inv, v_var = out.v_inv[:n_ct], out.v_var[:n_ct]
             # the terms against the teacher's raw velocity at t': at t' = 1 it is E[X_1 - X_0 | X_1] = X_1,
             # not X_1 - X_0 (X_1 holds no trace of X_0), so there they are left out (cross_at_end="skip")
-            keep = (t2_ct < 1.0).float() if cfg.cross_at_end == "skip" else None
+            t_cross = t3_ct if cross else t2_ct
+            keep = (t_cross < 1.0).float() if cfg.cross_at_end == "skip" else None
             if cfg.use_decoupled:
-                parts["ct_inv"] = cfg.lambda_dec * F.mse_loss(v_inv, te1.v_inv)
-                parts["inv_cross"] = cfg.lambda_dec * masked_mean((v_inv - te2.v_inv) ** 2, keep)
-                parts["var_flow"] = cfg.lambda_dec * F.mse_loss(v_var, te1.v_var)
+                terms = {"ct_inv": lambda: F.mse_loss(v_inv, te1.v_inv),
+                         "inv_cross": lambda: masked_mean((v_inv - te3.v_inv) ** 2, keep),
+                         "var_flow": lambda: F.mse_loss(v_var, te1.v_var)}
+                for name in cfg.dec_terms:
+                    parts[name] = cfg.lambda_dec * terms[name]()
             if cfg.use_reg:
-                parts.update(reg_loss(v_inv, te2.v_inv, cfg.lambda_temporal, cfg.lambda_spatial, keep))
+                parts.update(reg_loss(v_inv, te3.v_inv, cfg.lambda_temporal, cfg.lambda_spatial, keep))
     if want_recon and out.recon is not None:
         parts["recon"] = cfg.lambda_recon * out.recon
     total = sum(parts.values())

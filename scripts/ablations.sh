@@ -2,7 +2,8 @@
 # Ablations of KoopmanFlow on one task, one training seed, the ladder's budget (steps x batch) and
 # evaluation (kf-eval, 50 episodes from seed 100000, NFE 1, the run's last checkpoint):
 #   full          the default (the ladder's KoopmanFlow cell: its run is reused when present)
-#   no_dec        lambda_dec = 0 (no L_decoupled)
+#   dec           with L_decoupled at the paper's lambda_dec 0.5 (off in `small`; skipped when the
+#                 earlier default's run results/ablation/<task>-dec05-full.json, the same config, exists)
 #   mlp_readout   the HKFFN replaced by an MLP readout of similar size
 #   no_reg        without L_reg
 #   no_ct         without L_CT (the CT slice trains as FM)
@@ -20,7 +21,7 @@ STEPS=${STEPS:-1500}
 EPISODES=${EPISODES:-50}
 CONFIG=${CONFIG:-small}
 SET=${SET:-"model.alpha=0.8"}
-VARIANTS=${VARIANTS:-"full no_dec mlp_readout no_reg no_ct dmd_advance dmd_identity"}
+VARIANTS=${VARIANTS:-"full dec mlp_readout no_reg no_ct dmd_advance dmd_identity"}
 NFES=${NFES-"2 5 10"}  # NFE 1 is the full row itself
 NICE=${NICE:-nice -n 5}
 data=data/${TASK#metaworld-}.zarr
@@ -33,7 +34,7 @@ source "$(dirname "$0")/lib.sh"  # stage
 variant_args() {  # the config and --set flags of a variant
   case "$1" in
     full) echo "$CONFIG" ;;
-    no_dec) echo "$CONFIG --set train.lambda_dec=0" ;;
+    dec) echo "$CONFIG --set train.use_decoupled=true --set train.lambda_dec=0.5" ;;
     mlp_readout) echo "$CONFIG:mlp_readout" ;;
     no_reg) echo "$CONFIG --set train.use_reg=false" ;;
     no_ct) echo "$CONFIG --set train.use_ct=false" ;;
@@ -45,6 +46,9 @@ variant_args() {  # the config and --set flags of a variant
 
 for v in $VARIANTS; do
   run=runs/ablation/$TASK-$v
+  if [ "$v" = dec ] && [ -f "results/ablation/$TASK-dec05-full.json" ]; then
+    echo "== skip $TASK dec: results/ablation/$TASK-dec05-full.json is that configuration"; continue
+  fi
   if [ "$v" = full ] && [ -f "runs/ladder/$TASK-koopmanflow/done" ] && [ ! -e "$run" ]; then
     ln -s "../ladder/$TASK-koopmanflow" "$run"  # the ladder's cell is the full model at this budget
   fi

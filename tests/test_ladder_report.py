@@ -27,6 +27,9 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
     _result(res / "ablation" / "metaworld-lever-pull-full.json", 45)
     _result(res / "ablation" / "metaworld-lever-pull-no_reg.json", 30, mse=0.0005)
     _result(res / "ablation" / "metaworld-lever-pull-full-nfe5.json", 47, nfe=5)
+    _result(res / "ablation" / "metaworld-lever-pull-dec05-full.json", 33)  # the earlier default's set
+    _result(res / "ablation" / "metaworld-lever-pull-dec05-no_dec.json", 36)
+    _result(res / "ladder" / "dexart-laptop-koopmanflow-dec05-seen.json", 20)
     png, js = tmp_path / "ladder.png", tmp_path / "summary.json"
     assert ladder_report.main(["--results", str(res), "--png", str(png), "--json", str(js)]) == 0
     summary = json.loads(js.read_text())
@@ -37,6 +40,10 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
     abl = summary["ablations"]["metaworld-lever-pull"]
     assert abl["without L_reg"]["success_pct"] == 60.0 and abl["KoopmanFlow NFE 5"]["success_pct"] == 94.0
     assert abl["without L_CT"] is None
+    assert abl["with L_decoupled (lambda_dec 0.5, the paper)"]["successes"] == 33  # that set's full run
+    earlier = summary["ablations"]["metaworld-lever-pull, with L_decoupled"]
+    assert earlier["lambda_dec = 0"]["successes"] == 36 and earlier["without L_reg"] is None
+    assert summary["ladder"]["KoopmanFlow + L_decoupled (lambda_dec 0.5) NFE 1"]["dexart-laptop seen"]["successes"] == 20
     md = ladder_report.markdown(ladder_report.ladder(res), ladder_report.ablations(res))
     assert "| KoopmanFlow NFE 1 | 80 | 82 | 84 | 86 | 88 | 90 | not run |" in md
     assert "| 85.0 |" in md  # the MetaWorld mean of the six cells

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from koopmanflow.policy.config import get_preset
+from koopmanflow.policy.config import ConfigError, get_preset
 from koopmanflow.policy.ema import EMA, ema_decay
 from koopmanflow.policy.losses import (ct_target, fused_loss, interpolate, reg_loss, sample_ct_times, sample_fm_t,
                                        split_batch)
@@ -92,18 +92,23 @@ def _manual(model, teacher, obs, x1, cfg, seed):
         te2 = teacher(obs_slice(obs, 0, n), xt2, t2, dt_te)
         dt_an = dt if cfg.anchor_dt == "same" else torch.zeros(n)  # at the student's own point
         te1 = teacher(obs_slice(obs, 0, n), xt, t_ct, dt_an)
+        t3, te3 = t2, te2  # the cross terms' later point: t' ...
+        if cfg.cross_step > 0:  # ... or one step t + cross_step
+            t3 = torch.clamp(t_ct + cfg.cross_step, max=1.0)
+            dt_cr = torch.full((n,), cfg.cross_step) if cfg.teacher_dt == "same" else torch.zeros(n)
+            te3 = teacher(obs_slice(obs, 0, n), path(t3, x0[:n], x1[:n]), t3, dt_cr)
     target = (xt2 + (1 - t2)[:, None, None] * te2.v - xt) / (1 - t_ct)[:, None, None]
     mu = st.v_inv.mean(0, keepdim=True)
-    k = (t2 < 1) if cfg.cross_at_end == "skip" else torch.ones(n, dtype=torch.bool)  # samples of the t' terms
-    assert 0 < int(k.sum()) < n or cfg.cross_at_end == "keep"  # the draw has samples on both sides
+    k = (t3 < 1) if cfg.cross_at_end == "skip" else torch.ones(n, dtype=torch.bool)  # samples of the cross terms
+    assert 0 < int(k.sum()) and (int(k.sum()) < n or cfg.cross_at_end == "keep" or cfg.cross_step > 0)  # t' = 1 drawn
     return {
         "fm": sq(fm.v, (x1 - x0)[n:]).item(),
         "ct": sq(st.v, target).item(),
         "ct_inv": cfg.lambda_dec * sq(st.v_inv, te1.v_inv).item(),
-        "inv_cross": cfg.lambda_dec * sq(st.v_inv[k], te2.v_inv[k]).item(),
+        "inv_cross": cfg.lambda_dec * sq(st.v_inv[k], te3.v_inv[k]).item(),
         "var_flow": cfg.lambda_dec * sq(st.v_var, te1.v_var).item(),
-        "temp_diff": cfg.lambda_temporal * ab(st.v_inv[k], te2.v_inv[k]).item(),
-        "change_rate": cfg.lambda_temporal * ab(st.v_inv[k].diff(dim=1), te2.v_inv[k].diff(dim=1)).item(),
+        "temp_diff": cfg.lambda_temporal * ab(st.v_inv[k], te3.v_inv[k]).item(),
+        "change_rate": cfg.lambda_temporal * ab(st.v_inv[k].diff(dim=1), te3.v_inv[k].diff(dim=1)).item(),
         "spatial": cfg.lambda_spatial * ab(st.v_inv, mu.expand_as(st.v_inv)).item(),
     }
 
@@ -128,9 +133,10 @@ def test_each_loss_term_matches_the_formulas():
     obs = {"agent_pos": torch.randn(B, 2, 5)}
     x1 = torch.randn(B, 4, 3)
     seen = {}
-    for teacher_dt, at_end, anchor in (("zero", "skip", "zero"), ("same", "skip", "zero"), ("zero", "keep", "zero"),
-                                       ("zero", "skip", "same")):
-        cfg = dataclasses.replace(p.train, teacher_dt=teacher_dt, cross_at_end=at_end, anchor_dt=anchor)
+    for teacher_dt, at_end, anchor, step in (("zero", "skip", "zero", 0.0), ("same", "skip", "zero", 0.0),
+                                             ("zero", "keep", "zero", 0.0), ("zero", "skip", "same", 0.0),
+                                             ("zero", "skip", "zero", 0.1), ("same", "skip", "zero", 0.1)):
+        cfg = dataclasses.replace(p.train, teacher_dt=teacher_dt, cross_at_end=at_end, anchor_dt=anchor, cross_step=step)
         total, parts = fused_loss(model, teacher, obs, x1, cfg, torch.Generator().manual_seed(7))
         want = _manual(model, teacher, obs, x1, cfg, 7)
         assert set(parts) == set(want)
@@ -139,8 +145,16 @@ def test_each_loss_term_matches_the_formulas():
             assert math.isfinite(parts[k])
         assert total.item() == pytest.approx(sum(want.values()), rel=1e-4)
         assert parts["var_flow"] > 0 and parts["ct_inv"] > 0
-        seen[teacher_dt, at_end, anchor] = parts
+        for sc in (False, True):  # the teacher's calls one by one and batched give the same terms
+            _, other = fused_loss(model, teacher, obs, x1, dataclasses.replace(cfg, shortcuts=sc),
+                                  torch.Generator().manual_seed(7))
+            assert other == pytest.approx(parts, rel=1e-5, abs=1e-8)
+        seen[teacher_dt, at_end, anchor, step] = parts
+    seen = {k[:3] if k[3] == 0.0 else k: v for k, v in seen.items()}
+    step = seen["zero", "skip", "zero", 0.1]
     base = seen["zero", "skip", "zero"]
+    assert step["inv_cross"] != pytest.approx(base["inv_cross"], rel=1e-4)  # one step later, not t'
+    assert step["ct"] == pytest.approx(base["ct"], rel=1e-6) and step["ct_inv"] == pytest.approx(base["ct_inv"], rel=1e-6)
     assert base["ct"] != pytest.approx(seen["same", "skip", "zero"]["ct"], rel=1e-4)  # the teacher's dt changes the target
     assert base["inv_cross"] != pytest.approx(seen["zero", "keep", "zero"]["inv_cross"], rel=1e-4)  # t' = 1 left out
     assert base["ct_inv"] != pytest.approx(seen["zero", "skip", "same"]["ct_inv"], rel=1e-4)  # the anchor's dt
@@ -158,6 +172,16 @@ def test_switches_drop_terms():
         setattr(cfg, flag, False)
         _, parts = fused_loss(model, teacher, obs, x1, cfg)
         assert not (gone & set(parts)) and "fm" in parts
+    # some of L_decoupled's terms: the others are gone, the ones kept have the values of the full set
+    full = fused_loss(model, teacher, obs, x1, get_preset("tiny").train, torch.Generator().manual_seed(3))[1]
+    for keep in (("inv_cross",), ("ct_inv", "var_flow")):
+        cfg = get_preset("tiny").train
+        cfg.dec_terms = keep
+        _, parts = fused_loss(model, teacher, obs, x1, cfg, torch.Generator().manual_seed(3))
+        assert {"ct_inv", "inv_cross", "var_flow"} & set(parts) == set(keep)
+        assert all(parts[k] == pytest.approx(full[k], rel=1e-5, abs=1e-9) for k in keep)
+    with pytest.raises(ConfigError, match="dec_terms"):
+        dataclasses.replace(get_preset("tiny").train, dec_terms=("ct_inv", "nope")).validate()
     # without L_CT every sample trains as FM: the loss is the FM loss of the whole batch, none dropped
     cfg = get_preset("tiny").train
     cfg.use_ct = False
