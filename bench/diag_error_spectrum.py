@@ -50,11 +50,7 @@ def spectrum(ckpt: str, data: str, n: int) -> dict:
     err = out["actions"] - x1
     power = lambda x: torch.fft.rfft(x, dim=1).abs().pow(2).sum(-1).mean(0) / x.shape[1]  # noqa: E731
     branches = {}
-    if model.has_hkffn:  # the one-step query's two sub-velocities (unfolded: the training-time maps)
-        model.train(False)
-        for m in model.modules():
-            if hasattr(m, "unfold"):
-                m.unfold()
+    if model.has_hkffn:  # the one-step query's two sub-velocities
         with torch.no_grad():
             c, tok = model.encode_obs(obs)
             B = x0.shape[0]

@@ -33,7 +33,8 @@ PAPER = {"KoopmanFlow": {"drawer-open": 100, "door-open": 100, "button-press-top
                          "adroit-door": 86.3},
          "other": {"dexart-laptop seen": ("ManiFlow", 93.0), "dexart-bucket seen": ("ManiFlow", 35.3),
                    "adroit-door": ("DP3", 76.7)}}
-ABLATIONS = (("full", "KoopmanFlow (default)"), ("dec", "with L_decoupled (lambda_dec 0.5, the paper)"),
+DEC_ROW = "with L_decoupled (lambda_dec 0.5, the paper)"
+ABLATIONS = (("full", "KoopmanFlow (default)"), ("dec", DEC_ROW),
              ("mlp_readout", "HKFFN -> MLP readout"), ("no_reg", "without L_reg"), ("no_ct", "without L_CT"),
              ("dmd_advance", "DMD readout `advance`"), ("dmd_identity", "no DMD (K_loc = I)"))
 # the ablations run around the earlier default (L_decoupled on at 0.5): files <task>-dec05-<variant>.json
@@ -73,8 +74,8 @@ def ablations(results: Path) -> dict:
     for task in tasks:
         for prefix, table, name in (("", ABLATIONS, task), ("dec05-", ABLATIONS_DEC05, f"{task}, with L_decoupled")):
             rows = {label: _cell(results / "ablation" / f"{task}-{prefix}{v}.json") for v, label in table}
-            if not prefix and rows[ABLATIONS[1][1]] is None:
-                rows[ABLATIONS[1][1]] = _cell(results / "ablation" / f"{task}-dec05-full.json")
+            if not prefix and rows[DEC_ROW] is None:
+                rows[DEC_ROW] = _cell(results / "ablation" / f"{task}-dec05-full.json")
             for k in (2, 5, 10):
                 rows[f"KoopmanFlow NFE {k}"] = _cell(results / "ablation" / f"{task}-{prefix}full-nfe{k}.json")
             if any(c is not None for c in rows.values()):

@@ -136,36 +136,30 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
             tc, ttok = teacher.encode_obs(_take(obs, slice(0, n_ct)))
             dt_te = dt_ct if cfg.teacher_dt == "same" else torch.zeros_like(dt_ct)
             dt_an = dt_ct if cfg.anchor_dt == "same" else torch.zeros_like(dt_ct)  # at the student's own point
-            # the cross terms' later point: t' itself, or one step t + cross_step (then a third teacher call)
-            cross = model.has_hkffn and (cfg.use_decoupled or cfg.use_reg) and cfg.cross_step > 0
-            if cross:
+            # the teacher's points: (X_t', t') for the CT target and, as needed, (X_t, t) for the anchor terms
+            # and (X_{t+s}, t+s) for the cross terms when they are one step s later (train.cross_step)
+            points = {"t2": (x_t2, t2_ct, dt_te)}
+            if model.has_hkffn and cfg.use_decoupled and {"ct_inv", "var_flow"} & set(cfg.dec_terms):
+                points["anchor"] = (xt_c, t_ct, dt_an)
+            cross_used = model.has_hkffn and (cfg.use_reg or (cfg.use_decoupled and "inv_cross" in cfg.dec_terms))
+            if cross_used and cfg.cross_step > 0:
                 t3_ct = torch.clamp(t_ct + cfg.cross_step, max=1.0)
-                x_t3 = interpolate(x0_c, x1_c, t3_ct)
                 dt_cr = torch.full_like(dt_ct, cfg.cross_step) if cfg.teacher_dt == "same" else torch.zeros_like(dt_ct)
-            anchor = model.has_hkffn and cfg.use_decoupled and bool({"ct_inv", "var_flow"} & set(cfg.dec_terms))
-            if cfg.shortcuts and (anchor or cross):  # the teacher's evaluations as one batched call
-                xs, ts, ds = [x_t2], [t2_ct], [dt_te]
-                if anchor:
-                    xs, ts, ds = xs + [xt_c], ts + [t_ct], ds + [dt_an]
-                if cross:
-                    xs, ts, ds = xs + [x_t3], ts + [t3_ct], ds + [dt_cr]
-                k = len(xs)
-                parts_te = _split(teacher.velocity(torch.cat(xs), torch.cat(ts), torch.cat(ds),
-                                                   torch.cat([tc] * k), torch.cat([ttok] * k)), n_ct, k)
-                te2 = parts_te[0]
-                te1 = parts_te[1] if anchor else None
-                te3 = parts_te[-1] if cross else te2
+                points["cross"] = (interpolate(x0_c, x1_c, t3_ct), t3_ct, dt_cr)
+            if cfg.shortcuts and len(points) > 1:  # all of them as one batched call
+                k = len(points)
+                xs, ts, ds = (torch.cat(z) for z in zip(*points.values()))
+                te = dict(zip(points, _split(teacher.velocity(xs, ts, ds, torch.cat([tc] * k), torch.cat([ttok] * k)), n_ct, k)))
             else:
-                te2 = teacher.velocity(x_t2, t2_ct, dt_te, tc, ttok)
-                te1 = teacher.velocity(xt_c, t_ct, dt_an, tc, ttok) if anchor else None
-                te3 = teacher.velocity(x_t3, t3_ct, dt_cr, tc, ttok) if cross else te2
+                te = {name: teacher.velocity(x, t_, d, tc, ttok) for name, (x, t_, d) in points.items()}
+            te2, te1 = te["t2"], te.get("anchor")
+            te3, t_cross = (te["cross"], points["cross"][1]) if "cross" in te else (te2, t2_ct)
             target = ct_target(xt_c, t_ct, x_t2, t2_ct, te2.v)
         parts["ct"] = F.mse_loss(out.v[:n_ct], target)
         if model.has_hkffn:
             v_inv, v_var = out.v_inv[:n_ct], out.v_var[:n_ct]
             # the terms against the teacher's raw velocity at t': at t' = 1 it is E[X_1 - X_0 | X_1] = X_1,
             # not X_1 - X_0 (X_1 holds no trace of X_0), so there they are left out (cross_at_end="skip")
-            t_cross = t3_ct if cross else t2_ct
             keep = (t_cross < 1.0).float() if cfg.cross_at_end == "skip" else None
             if cfg.use_decoupled:
                 terms = {"ct_inv": lambda: F.mse_loss(v_inv, te1.v_inv),
