@@ -2,8 +2,9 @@
 
     python bench/viewer_screenshot.py [--out docs/rerun-viewer.png] [--env dexart-bucket] [--wait 40]
 
-Starts `kf-serve --rerun serve:PORT` on a random tiny checkpoint of the env's spaces (untrained: the
-picture shows the layout and live plots, not a trained policy's energies), runs `kf-client --image
+Starts `kf-serve --rerun serve:PORT` on the bundled checkpoint (on dexart-bucket; for another env, or with
+`--ckpt random`, a random tiny checkpoint of the env's spaces, which shows the layout, not a trained
+policy's energies), runs `kf-client --image
 --rerun connect:...` for a few episodes into the same viewer (the camera images are only logged; the
 tiny policy reads state and point cloud), opens the web viewer in headless Chromium
 (Debian's `chromium`; `apt-get install chromium`), waits until the page has drawn, and saves a PNG.
@@ -174,15 +175,18 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=str(ROOT / "docs" / "rerun-viewer.png"))
     ap.add_argument("--env", default="dexart-bucket")
-    ap.add_argument("--episodes", type=int, default=2)
-    ap.add_argument("--max-steps", type=int, default=80)
-    ap.add_argument("--wait", type=float, default=60.0, help="seconds for the viewer to load and draw (the software "
+    ap.add_argument("--episodes", type=int, default=1)
+    ap.add_argument("--max-steps", type=int, default=300, help="steps per episode (dexart-bucket's horizon: 300)")
+    ap.add_argument("--wait", type=float, default=150.0, help="seconds for the viewer to load and draw (the software "
                     "rasterizer of headless Chromium is slow)")
-    ap.add_argument("--ckpt", default=None, help="checkpoint to serve (default: a random tiny one)")
+    ap.add_argument("--ckpt", default=None, help="checkpoint to serve (default: the bundled one on dexart-bucket, "
+                    "else a random tiny one; 'random': always the random tiny one)")
     a = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     tmp = Path(tempfile.mkdtemp(prefix="kf-shot-"))
-    ckpt = Path(a.ckpt) if a.ckpt else make_ckpt(a.env, tmp / "ckpt")
+    if a.ckpt is None and a.env == "dexart-bucket":
+        a.ckpt = str(ROOT / "checkpoints" / "dexart-bucket-small")
+    ckpt = make_ckpt(a.env, tmp / "ckpt") if a.ckpt in (None, "random") else Path(a.ckpt)
     zport, gport, wport = free_port(), free_port(), free_port()
     ep = f"tcp/127.0.0.1:{zport}"
     server = start([str(BIN / "kf-serve"), "--ckpt", str(ckpt), "--listen", ep, "--threads", "1",

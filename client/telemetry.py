@@ -18,6 +18,21 @@ from koopmanflow.rerun_io import (DEFAULT_WEB_PORT, TIMELINE, LogWorker, RerunMo
 log = logging.getLogger("koopmanflow.telemetry")
 
 
+# blue (low) -> teal -> yellow (high): the table-top scene reads as layers of height
+_RAMP = np.array([[40, 60, 160], [30, 160, 150], [250, 220, 60]], dtype=np.float64)
+
+
+def height_colors(points: np.ndarray) -> np.ndarray:
+    """RGB (N, 3) uint8 per point from its height within this cloud (z, lowest blue, highest yellow):
+    one colour for every point hides the scene's shape in a 3D view."""
+    z = np.asarray(points, dtype=np.float64).reshape(-1, 3)[:, 2]
+    span = float(z.max() - z.min()) if len(z) else 0.0
+    t = (z - z.min()) / span if span > 1e-9 else np.zeros_like(z)
+    seg = np.minimum((t * 2).astype(int), 1)  # which half of the ramp
+    w = (t * 2 - seg)[:, None]
+    return np.round((1 - w) * _RAMP[seg] + w * _RAMP[seg + 1]).astype(np.uint8)
+
+
 class ClientTelemetry:
     """One Rerun recording for one client session: what the client sees and does, on the ``step`` timeline.
 
@@ -87,7 +102,7 @@ class ClientTelemetry:
             rec.log("camera/image", rr.Image(obs["image"]))
         if "point_cloud" in obs:
             pc = obs["point_cloud"].reshape(-1, 3)
-            rec.log("world/point_cloud", rr.Points3D(pc, radii=0.004))
+            rec.log("world/point_cloud", rr.Points3D(pc, radii=0.004, colors=height_colors(pc)))
         if "agent_pos" in obs:
             rec.log("state/agent_pos", rr.Scalars(obs["agent_pos"].reshape(-1)))
         rec.log("action/executed", rr.Scalars(action.reshape(-1)))

@@ -76,6 +76,12 @@ def test_serve_and_two_clients_save_two_recordings_that_do_not_mix(procs, tiny_c
         assert set(q_steps) <= set(act_steps) and STEPS in q_steps  # episode 2 asks at its own offset
         for path in ("world/point_cloud", "state/agent_pos", "episode/success", "policy/held"):
             assert c[path].steps() == act_steps, path
+        cloud = c["world/point_cloud"].rows[-1][2]  # coloured by height: the lowest point blue, the highest yellow
+        pos = np.asarray(cloud["Points3D:positions"]).reshape(-1, 3)
+        rgba = np.asarray(cloud["Points3D:colors"]).astype(np.uint32)  # packed 0xRRGGBBAA, one per point
+        assert len(rgba) == len(pos) > 100
+        low, high = rgba[pos[:, 2].argmin()], rgba[pos[:, 2].argmax()]
+        assert (low >> 8) & 0xFF > (low >> 24) and (high >> 24) > (high >> 8) & 0xFF  # blue low, red-yellow high
 
     # the two sessions saw different observations: their energies differ (nothing was mixed up)
     e = [[v["Scalars:scalars"][0] for _, _, v in read_recordings([tmp_path / f"srv.{r}.rrd"])[r]["energy/v_inv"].rows]
