@@ -202,6 +202,9 @@ def collect(
                 )
             attrs = {k: v for k, v in asdict(summary).items() if v is not None}
             attrs.pop("out")
+            spec = getattr(env.unwrapped, "translation_spec", None)
+            if spec is not None:  # for train.shift_aug (policy/dataset.py: shift_batch)
+                attrs["translation"] = spec()
             writer.commit(attrs)
     finally:
         env.close()

@@ -258,6 +258,18 @@ class DexArtEnv(gym.Env):
         info = self._info(events)
         return self._obs(), float(info["success"]), False, self._t >= self.horizon, info
 
+    def translation_spec(self) -> dict:
+        """How the observation and the action move when the whole scene moves by (dx, dy, dz) in the
+        world (for training's shift augmentation, ``train.shift_aug``; kf-collect stores it in the
+        dataset): the cloud's columns are world x, y, z; the hand base's slide joints map onto the
+        world as (ARTx, ARTy, ARTz) -> (-x, z, y) (``dexart_hand``); each action is its actuator's
+        target scaled onto [-1, 1], so it moves by 2 / (control range) per metre."""
+        rows = [(0, 0, -1.0), (1, 2, 1.0), (2, 1, 1.0)]  # (ARTx, ARTy, ARTz): (dim, world axis, metres per metre)
+        span = self._ctrl_hi - self._ctrl_lo
+        return {"point_cloud": [0, 1, 2],
+                "agent_pos": [[d, ax, c] for d, ax, c in rows],
+                "action": [[d, ax, float(c * 2.0 / span[d])] for d, ax, c in rows]}
+
     def action_for_ctrl(self, ctrl: np.ndarray) -> np.ndarray:
         """The action in [-1, 1] that commands actuator controls ``ctrl`` (clipped to their ranges)."""
         c = np.clip(ctrl, self._ctrl_lo, self._ctrl_hi)

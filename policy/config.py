@@ -171,6 +171,12 @@ class TrainConfig:
     """std of Gaussian noise added to the normalised ``agent_pos`` of every training sample (ours; 0: none).
     Against a policy that continues its own past motion (read from the state history) instead of reading
     the scene: with the fine detail of the state blurred, the point cloud is what tells demos apart."""
+    shift_aug: float = 0.0
+    """half-width [m] of a uniform random shift of the whole scene in x and y per training sample (ours;
+    0: none): the point cloud, and the state and action dimensions that are positions in the world,
+    move together (the dataset's translation spec, written by kf-collect from the env's
+    ``translation_spec()``). With few demonstrations the policy sees few object positions; the shift
+    shows it that its targets move with the scene."""
     shortcuts: bool = True
     """exact rearrangements of the training step (the same values and gradients up to float rounding):
     selected-point backward in the point-cloud encoder, value-last cross-attention, the teacher's two
@@ -201,6 +207,8 @@ class TrainConfig:
             raise ConfigError(f"fm_t_dist must be 'uniform' or 'beta', got {self.fm_t_dist!r}")
         if self.state_noise < 0:
             raise ConfigError(f"state_noise must be >= 0, got {self.state_noise}")
+        if self.shift_aug < 0:
+            raise ConfigError(f"shift_aug must be >= 0 (metres), got {self.shift_aug}")
         if self.batch_size < 2:
             raise ConfigError(f"batch_size must be >= 2, got {self.batch_size}")
         return self

@@ -30,6 +30,7 @@ class DatasetError(KoopmanflowError, ValueError):
 class ReplayBuffer:
     data: dict[str, np.ndarray]  # "action" and observation keys, all (N_steps, ...)
     episode_ends: np.ndarray
+    translation: dict | None = None  # how the arrays move when the scene moves (see shift_batch), or None
 
     @property
     def n_episodes(self) -> int:
@@ -54,6 +55,48 @@ class ReplayBuffer:
     @property
     def action_dim(self) -> int:
         return int(self.data["action"].shape[1])
+
+
+def check_translation(spec, where: str = "translation") -> dict:
+    """Validate a translation spec (see :func:`shift_batch`) and return it as plain lists."""
+    if not isinstance(spec, dict) or "point_cloud" not in spec:
+        raise DatasetError(f"{where}: expected a dict with 'point_cloud' (the cloud's x, y, z columns) and optional "
+                           f"'agent_pos' / 'action' lists of [dim, axis, coef]; got {spec!r}")
+    out = {"point_cloud": [int(c) for c in spec["point_cloud"]]}
+    if sorted(out["point_cloud"]) != [0, 1, 2]:
+        raise DatasetError(f"{where}: 'point_cloud' must list the columns 0, 1, 2 (x, y, z); got {spec['point_cloud']}")
+    for k in ("agent_pos", "action"):
+        rows = spec.get(k, [])
+        try:
+            out[k] = [[int(d), int(ax), float(c)] for d, ax, c in rows]
+        except (TypeError, ValueError):
+            raise DatasetError(f"{where}: {k!r} must be a list of [dim, axis, coef]; got {rows!r}") from None
+        if any(not 0 <= ax <= 2 for _, ax, _ in out[k]):
+            raise DatasetError(f"{where}: {k!r} axes must be 0, 1 or 2 (x, y, z); got {rows!r}")
+    return out
+
+
+def shift_batch(batch: dict[str, np.ndarray], spec: dict, shift: np.ndarray) -> dict[str, np.ndarray]:
+    """The batch as it would be with the whole scene moved by ``shift`` (B, 3) metres, per sample: every
+    point of the cloud moves by it, and each listed state / action dimension by ``coef * shift[axis]``
+    (``spec``: {"point_cloud": [x, y, z columns], "agent_pos": [[dim, axis, coef], ...], "action": [...]},
+    the env's ``translation_spec()``, stored by kf-collect in the dataset's attrs). The same shift for a
+    sample's whole observation history and action chunk. Returns new arrays; the input is not changed."""
+    B = len(batch["action"])
+    shift = np.asarray(shift, np.float32).reshape(B, 3)
+    out = dict(batch)
+    if "point_cloud" in batch:
+        cols = spec["point_cloud"]
+        pc = batch["point_cloud"].copy()  # (B, n_obs, N, 3)
+        pc[..., cols] += shift[:, None, None, :]
+        out["point_cloud"] = pc
+    for k in ("agent_pos", "action"):
+        if k in batch and spec.get(k):
+            a = batch[k].copy()  # (B, L, D)
+            for d, ax, c in spec[k]:
+                a[..., d] += np.float32(c) * shift[:, None, ax]
+            out[k] = a
+    return out
 
 
 def load_replay_buffer(path: str | Path, keys: list[str] | None = None) -> ReplayBuffer:
@@ -90,7 +133,8 @@ def load_replay_buffer(path: str | Path, keys: list[str] | None = None) -> Repla
             raise DatasetError(f"{p}: data/{k} has {len(a)} steps but data/action has {n}")
     if "image" in out and out["image"].shape[-1] != 3 and out["image"].shape[1] == 3:
         out["image"] = np.moveaxis(out["image"], 1, -1)  # CHW (some DP3 sets) -> HWC
-    return ReplayBuffer(out, ends)
+    spec = root.attrs.get("translation")
+    return ReplayBuffer(out, ends, check_translation(spec, f"{p} attrs 'translation'") if spec is not None else None)
 
 
 def load_replay_buffers(paths, keys: list[str] | None = None) -> ReplayBuffer:
@@ -111,7 +155,13 @@ def load_replay_buffers(paths, keys: list[str] | None = None) -> ReplayBuffer:
     data = {k: np.concatenate([b.data[k] for b in bufs]) for k in first.data}
     offsets = np.cumsum([0] + [b.n_steps for b in bufs[:-1]])
     ends = np.concatenate([b.episode_ends + o for b, o in zip(bufs, offsets)])
-    return ReplayBuffer(data, ends)
+    specs = [b.translation for b in bufs]
+    if None in specs:  # a file without one: none for the whole (training with train.shift_aug then says so)
+        return ReplayBuffer(data, ends, None)
+    if any(sp != specs[0] for sp in specs):
+        raise DatasetError(f"{[str(p) for p in paths]} hold different translation specs in their attrs: datasets "
+                           "to combine must come from the same env")
+    return ReplayBuffer(data, ends, specs[0])
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:

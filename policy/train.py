@@ -30,7 +30,7 @@ from torch.profiler import record_function
 
 from .checkpoint import CheckpointError, load_train_state, read_train_meta, save_checkpoint, save_train_state
 from .config import ConfigError, Preset, get_preset, override, to_dict
-from .dataset import SequenceSampler, load_replay_buffers, split_episodes
+from .dataset import DatasetError, SequenceSampler, load_replay_buffers, shift_batch, split_episodes
 from .ema import EMA
 from .losses import fused_loss
 from .model import KoopmanFlowNet
@@ -160,7 +160,12 @@ def train_step(loss_mod: nn.Module, model: KoopmanFlowNet, ema: EMA, opt: torch.
     with record_function("kf/data"):
         rng = np.random.default_rng([tc.seed, step, rank])
         gen = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**62)))
-        obs, x1 = _to_torch(sampler.sample(tc.batch_size, rng), norm, device)
+        batch = sampler.sample(tc.batch_size, rng)
+        if tc.shift_aug > 0:  # augmentation: the whole scene moved in x, y (dataset.shift_batch)
+            shift = np.zeros((tc.batch_size, 3), np.float32)
+            shift[:, :2] = rng.uniform(-tc.shift_aug, tc.shift_aug, (tc.batch_size, 2))
+            batch = shift_batch(batch, sampler.buf.translation, shift)
+        obs, x1 = _to_torch(batch, norm, device)
         if tc.state_noise > 0 and "agent_pos" in obs:  # augmentation: the proprioceptive history made coarser
             noise = torch.from_numpy(rng.standard_normal(obs["agent_pos"].shape).astype(np.float32)).to(device)
             obs["agent_pos"] = obs["agent_pos"] + tc.state_noise * noise
@@ -237,6 +242,10 @@ def _distributed(device: str) -> tuple[int, int, str]:
 def _load_data(data, obs_keys, p: Preset) -> _Data:
     tc, mc = p.train, p.model
     buf = load_replay_buffers(data, obs_keys)
+    if tc.shift_aug > 0 and buf.translation is None:
+        raise DatasetError(f"train.shift_aug={tc.shift_aug} needs the dataset's translation spec (attrs 'translation', "
+                           f"written by kf-collect for envs with a translation_spec()); {_data_str(data)} has none "
+                           "(or its files disagree): collect again, or train with train.shift_aug=0")
     train_eps, val_eps = split_episodes(buf.n_episodes, tc.val_fraction, tc.seed)
     train_sampler = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
     val_sampler = SequenceSampler(buf, val_eps if len(val_eps) else train_eps, mc.n_obs_steps, mc.horizon)

@@ -121,3 +121,37 @@ def test_expert_succeeds(task):
     assert "contact" in events
     if task != "faucet":  # the faucet's lever is pushed by the side of the hand, not grasped
         assert "grasp" in events
+
+
+def test_translation_spec_moves_the_hand_with_the_scene_and_kf_collect_stores_it(tmp_path):
+    """train.shift_aug moves the state and action by the env's translation_spec(): moving the base
+    joints by it moves the palm by exactly the world shift, and the actions by what action_for_ctrl
+    gives for the shifted targets; kf-collect writes it into the dataset's attrs."""
+    import mujoco
+    import zarr
+
+    from koopmanflow.envs.collect import collect
+
+    env = DexArtEnv("bucket")
+    try:
+        raw = env
+        env.reset(seed=3)
+        spec = raw.translation_spec()
+        d, delta = raw.data, np.array([0.02, -0.03, 0.01])
+        palm = d.body("palm").xpos.copy()
+        ctrl = d.ctrl.copy()
+        a0 = raw.action_for_ctrl(ctrl)
+        for dim, ax, c in spec["agent_pos"]:
+            d.qpos[raw._hand_qadr[dim]] += c * delta[ax]
+            ctrl[dim] += c * delta[ax]
+        mujoco.mj_kinematics(raw.model, d)
+        assert np.allclose(d.body("palm").xpos - palm, delta, atol=1e-4)
+        want = a0.copy()
+        for dim, ax, c in spec["action"]:
+            want[dim] += c * delta[ax]
+        assert np.allclose(raw.action_for_ctrl(ctrl), want, atol=1e-6)
+    finally:
+        env.close()
+    out = collect("dexart-bucket", 1, tmp_path / "b.zarr", seed=1000, progress=False)
+    assert out["episodes"] == 1
+    assert dict(zarr.open_group(str(tmp_path / "b.zarr"), mode="r").attrs)["translation"] == spec

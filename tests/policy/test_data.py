@@ -97,3 +97,55 @@ def test_normalizer_roundtrip_and_range():
     assert float(n.normalize("image", img).max()) == 1.0
     with pytest.raises(ValueError, match="NaN"):
         Normalizer.fit({"action": np.array([[np.nan]])})
+
+
+# ------------------------------------------------------------------ the scene-shift augmentation (train.shift_aug)
+SPEC = {"point_cloud": [0, 1, 2], "agent_pos": [[0, 0, -1.0], [1, 1, 2.0]], "action": [[0, 1, 0.5]]}
+
+
+def test_shift_batch_moves_cloud_state_and_action_together_and_leaves_the_input():
+    from koopmanflow.policy.dataset import check_translation, shift_batch
+
+    rng = np.random.default_rng(0)
+    batch = {"point_cloud": rng.normal(size=(2, 2, 5, 3)).astype(np.float32),
+             "agent_pos": rng.normal(size=(2, 2, 3)).astype(np.float32),
+             "action": rng.normal(size=(2, 4, 2)).astype(np.float32)}
+    before = {k: v.copy() for k, v in batch.items()}
+    shift = np.array([[0.01, -0.02, 0.0], [0.03, 0.0, 0.0]], np.float32)
+    out = shift_batch(batch, check_translation(SPEC), shift)
+    for k in batch:
+        assert np.array_equal(batch[k], before[k])  # not changed in place
+    assert np.allclose(out["point_cloud"] - before["point_cloud"], shift[:, None, None, :])
+    ds = out["agent_pos"] - before["agent_pos"]
+    assert np.allclose(ds[0, :, 0], -0.01) and np.allclose(ds[0, :, 1], -0.04) and np.allclose(ds[..., 2], 0)
+    assert np.allclose(ds[1, :, 0], -0.03) and np.allclose(ds[1, :, 1], 0.0)
+    da = out["action"] - before["action"]
+    assert np.allclose(da[0, :, 0], -0.01) and np.allclose(da[1, :, 0], 0.0) and np.allclose(da[..., 1], 0)
+
+
+@pytest.mark.parametrize("bad, match", [({"agent_pos": []}, "point_cloud"), ({"point_cloud": [0, 1]}, "columns"),
+                                        ({"point_cloud": [0, 1, 2], "action": [[0, 3, 1.0]]}, "axes"),
+                                        ({"point_cloud": [0, 1, 2], "action": [[0, 1]]}, "dim, axis, coef")])
+def test_bad_translation_specs_are_clear_errors(bad, match):
+    from koopmanflow.policy.dataset import check_translation
+
+    with pytest.raises(DatasetError, match=match):
+        check_translation(bad)
+
+
+def test_translation_spec_read_from_attrs_combined_and_required_by_shift_aug(tmp_path, buf_path):
+    from koopmanflow.policy.train import train
+
+    arrays = {"state": np.zeros((6, 2), np.float32), "action": np.zeros((6, 1), np.float32),
+              "point_cloud": np.zeros((6, 4, 3), np.float32), "episode_ends": np.array([3, 6])}
+    a = write_zarr(tmp_path / "a.zarr", arrays, attrs={"translation": SPEC})
+    b = write_zarr(tmp_path / "b.zarr", arrays, attrs={"translation": SPEC})
+    c = write_zarr(tmp_path / "c.zarr", arrays, attrs={"translation": {**SPEC, "action": []}})
+    assert load_replay_buffer(a).translation["agent_pos"] == SPEC["agent_pos"]
+    assert load_replay_buffer(buf_path).translation is None
+    assert load_replay_buffers([a, b]).translation == load_replay_buffer(a).translation
+    assert load_replay_buffers([a, buf_path]).translation is None  # one file without: none for the whole
+    with pytest.raises(DatasetError, match="different translation specs"):
+        load_replay_buffers([a, c])
+    with pytest.raises(DatasetError, match="shift_aug=0.03 needs the dataset's translation spec"):
+        train(buf_path, "tiny", tmp_path / "run", steps=2, overrides=["train.shift_aug=0.03"], progress=False)
