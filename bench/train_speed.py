@@ -13,7 +13,10 @@ round-robin (``--rounds`` rounds of ``--steps`` timed steps each, medians), so m
   evaluations in one call, fused AdamW), eager. The same values and gradients up to float rounding
   (tests/policy/test_train_speed.py);
 - ``default``: what kf-train runs at ``small``: the shortcuts and ``train.compile`` (torch.compile of
-  the encoders and the velocity field of student and teacher; its compile time is ``warmup_s``).
+  the encoders and the velocity field of student and teacher; its compile time is ``warmup_s``);
+- ``filed``: ``plain`` with L_decoupled on, the step as it was when the 3x target was set (``small``
+  has trained without L_decoupled since, for its fit); ``speedup_vs_filed`` mixes the
+  rearrangements with one loss term fewer and is reported beside ``speedup``, not instead of it.
 Every variant has its frequency masks frozen, as a run has after its warm-up (10% of the steps).
 Each part's share of a step (data loading, encoders, student velocity, EMA teacher, backward,
 optimiser, EMA update) comes from torch.profiler ranges (``kf/...``) over a separate profiled round.
@@ -61,14 +64,22 @@ def synthetic_buffer(state_dim: int, action_dim: int, episodes: int = 100, lengt
     return ReplayBuffer({k: v.astype(np.float32) for k, v in data.items()}, np.arange(1, episodes + 1) * length)
 
 
-VARIANTS = {"plain": (False, False), "shortcuts": (True, False), "default": (True, True)}  # (shortcuts, compile)
+# (shortcuts, compile, L_decoupled on). "filed" is the step as it was when the speed target was set: the
+# plain computation with L_decoupled (lambda_dec 0.5), which `small` then trained with; `small` has trained
+# without it since (held-out MSE 0.00042 against 0.00092, results/diag_fit_gap.json), so the default's
+# speed-up over it mixes the rearrangements with one loss term fewer, and is reported apart.
+VARIANTS = {"filed": (False, False, True), "plain": (False, False, None), "shortcuts": (True, False, None),
+            "default": (True, True, None)}
 
 
 class Variant:
-    def __init__(self, config: str, buf: ReplayBuffer, shortcuts: bool, compiled: bool = False, seed: int = 0):
+    def __init__(self, config: str, buf: ReplayBuffer, shortcuts: bool, compiled: bool = False,
+                 decoupled: bool | None = None, seed: int = 0):
         p = get_preset(config)
         self.tc, mc = p.train, p.model
         self.tc.shortcuts, self.tc.compile = shortcuts, compiled
+        if decoupled is not None:
+            self.tc.use_decoupled = decoupled
         torch.manual_seed(seed)
         self.sampler = SequenceSampler(buf, np.arange(buf.n_episodes), mc.n_obs_steps, mc.horizon)
         self.norm = Normalizer.fit({k: v[::10] for k, v in buf.data.items()})
@@ -102,7 +113,7 @@ class Variant:
 def bench_shape(name: str, config: str, steps: int, rounds: int) -> dict:
     S, A = SHAPES[name]
     buf = synthetic_buffer(S, A)
-    variants = {k: Variant(config, buf, sc, comp) for k, (sc, comp) in VARIANTS.items()}
+    variants = {k: Variant(config, buf, sc, comp, dec) for k, (sc, comp, dec) in VARIANTS.items()}
     batch = variants["plain"].tc.batch_size
     for v in variants.values():
         t0 = time.perf_counter()
@@ -120,23 +131,28 @@ def bench_shape(name: str, config: str, steps: int, rounds: int) -> dict:
                   "parts_ms": v.shares(max(3, steps // 4))}
     res["speedup_shortcuts"] = round(res["shortcuts"]["samples_per_s"] / res["plain"]["samples_per_s"], 3)
     res["speedup"] = round(res["default"]["samples_per_s"] / res["plain"]["samples_per_s"], 3)
+    res["speedup_vs_filed"] = round(res["default"]["samples_per_s"] / res["filed"]["samples_per_s"], 3)
     return res
 
 
 def quality(data: str, config: str, steps: int, overrides: list[str]) -> dict:
     out = {"data": data, "config": config, "steps": steps, "overrides": overrides}
     with tempfile.TemporaryDirectory() as tmp:
-        for k in ("plain", "default"):
-            sc, comp = VARIANTS[k]
+        for k in ("filed", "plain", "default"):
+            sc, comp, dec = VARIANTS[k]
             t0 = time.perf_counter()
             h = train(data, config, Path(tmp) / k, steps=steps, overrides=[
                 *overrides, f"train.shortcuts={str(sc).lower()}", f"train.compile={str(comp).lower()}",
-                f"train.ckpt_every={max(1, steps // 3)}"], progress=False)
+                f"train.ckpt_every={max(1, steps // 3)}",
+                *([f"train.use_decoupled={str(dec).lower()}"] if dec is not None else [])], progress=False)
             out[k] = {"val": h["val"], "wall_s": round(time.perf_counter() - t0, 1),
                       "final_train_loss": h["train"][-1]["loss"]}
     a, b = out["plain"]["val"][-1]["val_mse_nfe1"], out["default"]["val"][-1]["val_mse_nfe1"]
     out["val_mse_nfe1_ratio"] = round(b / a, 4)
     out["wall_speedup"] = round(out["plain"]["wall_s"] / out["default"]["wall_s"], 3)
+    f = out["filed"]["val"][-1]["val_mse_nfe1"]
+    out["val_mse_nfe1_ratio_vs_filed"] = round(b / f, 4)
+    out["wall_speedup_vs_filed"] = round(out["filed"]["wall_s"] / out["default"]["wall_s"], 3)
     return out
 
 
@@ -161,7 +177,8 @@ def main() -> int:
         res["shapes"][s] = bench_shape(s, a.config, a.steps, a.rounds)
         r = res["shapes"][s]
         print(f"{s}: plain {r['plain']['samples_per_s']} samples/s, shortcuts {r['shortcuts']['samples_per_s']}, "
-              f"default (shortcuts + compile) {r['default']['samples_per_s']}: x{r['speedup']}", flush=True)
+              f"default (shortcuts + compile) {r['default']['samples_per_s']}: x{r['speedup']}; as filed (plain, "
+              f"with L_decoupled) {r['filed']['samples_per_s']}: x{r['speedup_vs_filed']}", flush=True)
     if a.quality_data:
         res["quality"] = quality(a.quality_data, a.config, a.quality_steps, a.quality_set)
         q = res["quality"]
