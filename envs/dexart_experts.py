@@ -91,6 +91,9 @@ class BucketExpert(_Scripted):
       that followed the live bucket pose dragged the bucket along once the hook pulled on it;
     - the pull follows the arc slightly inside it (no tension on the hinge, which tipped the
       bucket) and never leads the measured bail angle by more than ``lead``.
+    - the hook goes down 4.5-5.5 cm beyond the wire: at 3-4 cm the fingertips cleared it by about
+      1 cm, and a policy that places the hook 1-2 cm short (bench/diag_bucket_stages.py) came down
+      on the wire instead of beyond it.
     The hook's hollow (where the wire should sit) is the palm-fixed point HOLLOW.
     """
 
@@ -104,7 +107,7 @@ class BucketExpert(_Scripted):
         env = self.env
         self.params = env.params[env.instance_index]
         self.dx = r.uniform(-0.012, 0.012)  # grasp point along the bar
-        self.out = r.uniform(0.03, 0.04)  # how far beyond the bar the hook goes down
+        self.out = r.uniform(0.045, 0.055)  # how far beyond the bar the hook goes down
         self.above = r.uniform(0.05, 0.09)
         self.lift = r.uniform(0.22, 0.28)
         scale = r.uniform(0.85, 1.15)
