@@ -24,14 +24,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from koopmanflow.envs.dexart_experts import BucketExpert  # noqa: E402
-from koopmanflow.envs.dexart_objects import BAIL_LYING  # noqa: E402
+from koopmanflow.envs.dexart_experts import BucketExpert
 
 STAGES = ("no_touch", "no_swing", "no_upright", "no_lift", "dropped", "success")
 
@@ -54,18 +54,12 @@ def classify(progress: np.ndarray, lift: np.ndarray, touch: np.ndarray, success:
 def hook_offset(geo) -> list[float]:
     """Where the hook's hollow (the palm point the expert puts the wire in) is relative to the bail's
     grasp point lying on the rim, in the bucket's frame at this step: (outward, along the bar, up) [m].
-    The expert comes down 3-4 cm outward of the wire and 8 mm below it, then pulls in."""
-    d = geo.env.data
+    The expert comes down 4.5-5.5 cm outward of the wire (3-4 cm before) and 8 mm below it, then pulls in."""
     geo._freeze()
-    lying = geo._apex(BAIL_LYING)
-    out = lying - geo._apex(BAIL_LYING + 0.3)
-    out[2] = 0.0
-    out /= np.linalg.norm(out) + 1e-9
+    lying, out = geo.lying_and_outward()
     bar = geo.frame[1][:, 0]
-    up = np.array([0.0, 0.0, 1.0])
-    hollow = d.body("palm").xpos + geo.HOLLOW
-    v = hollow - lying
-    return [round(float(v @ out), 4), round(float(v @ bar), 4), round(float(v @ up), 4)]
+    v = geo.env.data.body("palm").xpos + geo.HOLLOW - lying
+    return [round(float(v @ out), 4), round(float(v @ bar), 4), round(float(v[2]), 4)]
 
 
 def run_episode(env, seed: int, policy_env=None, expert_factory=None) -> dict:
@@ -151,7 +145,7 @@ def main() -> int:
         print(name, json.dumps(r), flush=True)
         r["per_episode"] = eps
         res["runs"][name] = r
-    res["command"] = "python " + " ".join(__import__("sys").argv)
+    res["command"] = "python " + " ".join(sys.argv)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(a.out).with_suffix(".tmp")
     tmp.write_text(json.dumps(res, indent=1) + "\n")

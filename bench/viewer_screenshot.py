@@ -5,8 +5,8 @@
 Starts `kf-serve --rerun serve:PORT` on the bundled checkpoint (on dexart-bucket; for another env, or with
 `--ckpt random`, a random tiny checkpoint of the env's spaces, which shows the layout, not a trained
 policy's energies), runs `kf-client --image
---rerun connect:...` for a few episodes into the same viewer (the camera images are only logged; the
-tiny policy reads state and point cloud), opens the web viewer in headless Chromium
+--rerun connect:...` for an episode into the same viewer (the camera images are only logged; the
+policy reads state and point cloud), opens the web viewer in headless Chromium
 (Debian's `chromium`; `apt-get install chromium`), waits until the page has drawn, and saves a PNG.
 Chromium is driven over its DevTools protocol with a minimal stdlib websocket client, and may resolve
 no host but 127.0.0.1 (`--host-resolver-rules`), so nothing outside this machine is contacted.

@@ -140,6 +140,15 @@ class BucketExpert(_Scripted):
         c, s = np.cos(phi), np.sin(phi)
         return pivot + rot @ np.array([self.dx, -s * h, c * h])
 
+    def lying_and_outward(self) -> tuple[np.ndarray, np.ndarray]:
+        """The grasp point of the bail lying on the rim (frozen bucket frame) and the horizontal unit
+        vector pointing away from the bucket there (roughly the bail's outward direction)."""
+        lying = self._apex(BAIL_LYING)
+        outward = lying - self._apex(BAIL_LYING + 0.3)
+        outward[2] = 0.0
+        outward /= np.linalg.norm(outward) + 1e-9
+        return lying, outward
+
     def act(self, obs: dict) -> np.ndarray:
         env, t, e = self.env, self.t, self.ends
         self.t += 1
@@ -150,10 +159,7 @@ class BucketExpert(_Scripted):
         self.finger_ctrl(ctrl, 0.35 * curl, 1.5 * curl, 1.35 * curl, thumb=tuple(curl * np.array(self.TUCK)))
         if t <= e[1]:
             self._freeze()  # track the bucket's pose while approaching; frozen from when the hook goes in
-        lying = self._apex(BAIL_LYING)
-        outward = lying - self._apex(BAIL_LYING + 0.3)  # roughly the bail's outward direction
-        outward[2] = 0.0
-        outward /= np.linalg.norm(outward) + 1e-9
+        lying, outward = self.lying_and_outward()
         beyond = lying + self.out * outward
         if t < e[0]:
             s = _smooth(t / e[0])

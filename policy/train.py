@@ -245,7 +245,7 @@ def _load_data(data, obs_keys, p: Preset) -> _Data:
     if tc.shift_aug > 0 and buf.translation is None:
         raise DatasetError(f"train.shift_aug={tc.shift_aug} needs the dataset's translation spec (attrs 'translation', "
                            f"written by kf-collect for envs with a translation_spec()); {_data_str(data)} has none "
-                           "(or its files disagree): collect again, or train with train.shift_aug=0")
+                           "(or one of its files has none): collect again, or train with train.shift_aug=0")
     train_eps, val_eps = split_episodes(buf.n_episodes, tc.val_fraction, tc.seed)
     train_sampler = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
     val_sampler = SequenceSampler(buf, val_eps if len(val_eps) else train_eps, mc.n_obs_steps, mc.horizon)

@@ -132,10 +132,9 @@ def test_translation_spec_moves_the_hand_with_the_scene_and_kf_collect_stores_it
 
     from koopmanflow.envs.collect import collect
 
-    env = DexArtEnv("bucket")
+    raw = DexArtEnv("bucket")
     try:
-        raw = env
-        env.reset(seed=3)
+        raw.reset(seed=3)
         spec = raw.translation_spec()
         d, delta = raw.data, np.array([0.02, -0.03, 0.01])
         palm = d.body("palm").xpos.copy()
@@ -151,7 +150,7 @@ def test_translation_spec_moves_the_hand_with_the_scene_and_kf_collect_stores_it
             want[dim] += c * delta[ax]
         assert np.allclose(raw.action_for_ctrl(ctrl), want, atol=1e-6)
     finally:
-        env.close()
+        raw.close()
     out = collect("dexart-bucket", 1, tmp_path / "b.zarr", seed=1000, progress=False)
     assert out["episodes"] == 1
     assert dict(zarr.open_group(str(tmp_path / "b.zarr"), mode="r").attrs)["translation"] == spec
