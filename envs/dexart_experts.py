@@ -99,6 +99,7 @@ class BucketExpert(_Scripted):
 
     HOLLOW = np.array([-0.011, 0.12, -0.024])  # palm -> inside of the curled fingers, world frame, hand unrotated
     TUCK = (-1.0, 0.0, -0.26, 0.52, 0.0)  # thumb THJ4..THJ0: tip raised above the palm, clear of the bail
+    OUT = (0.045, 0.055)  # how far beyond the bar the hook goes down [m], drawn per episode (6-7 cm: fewer lifts kept)
 
     def reset(self) -> None:
         r = self.rng
@@ -107,7 +108,7 @@ class BucketExpert(_Scripted):
         env = self.env
         self.params = env.params[env.instance_index]
         self.dx = r.uniform(-0.012, 0.012)  # grasp point along the bar
-        self.out = r.uniform(0.045, 0.055)  # how far beyond the bar the hook goes down
+        self.out = r.uniform(*self.OUT)  # how far beyond the bar the hook goes down
         self.above = r.uniform(0.05, 0.09)
         self.lift = r.uniform(0.22, 0.28)
         scale = r.uniform(0.85, 1.15)
