@@ -11,10 +11,42 @@ QK-Norm (RMS-normalised queries and keys) bounds the attention logits (Sec. 3.1,
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+
+class FactoredTokens(NamedTuple):
+    """Observation tokens with the point tokens left unprojected (training; the point-cloud encoder's
+    ``factored``): the tokens are ``dense`` (B, Ld, D) (or None) followed by feat W^T + b, with the point
+    features feat (B, Lp, C) and the encoder's linear token projection W (D, C), b (D). The
+    cross-attention, linear in its context up to the softmax, folds W and b into its own key and value
+    maps (``Attention._cross_value_last``); cross-attention has no position along its keys, so the
+    order of the tokens does not matter."""
+    dense: torch.Tensor | None
+    feat: torch.Tensor
+    weight: torch.Tensor
+    bias: torch.Tensor
+
+    @property
+    def length(self) -> int:
+        return self.feat.shape[1] + (0 if self.dense is None else self.dense.shape[1])
+
+    def materialize(self) -> torch.Tensor:
+        """The tokens as one (B, L, D) tensor, as the unfactored encoder returns them."""
+        pts = F.linear(self.feat, self.weight, self.bias)
+        return pts if self.dense is None else torch.cat([self.dense, pts], dim=1)
+
+    def repeat(self, k: int) -> "FactoredTokens":
+        """k copies stacked along the batch (the teacher's batched evaluations)."""
+        return FactoredTokens(None if self.dense is None else torch.cat([self.dense] * k), torch.cat([self.feat] * k),
+                              self.weight, self.bias)
+
+
+def repeat_tokens(tok: "torch.Tensor | FactoredTokens", k: int) -> "torch.Tensor | FactoredTokens":
+    return tok.repeat(k) if isinstance(tok, FactoredTokens) else torch.cat([tok] * k)
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -89,11 +121,16 @@ class Attention(nn.Module):
         self.k_norm = QKNorm(self.hd)
         self.out = nn.Linear(D, D)
         self.value_last = True  # training: the rearranged cross-attention (see _cross_value_last)
+        self.value_last_eval = False  # also in eval mode (the EMA teacher in training; not inference)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, ctx: "torch.Tensor | FactoredTokens | None" = None) -> torch.Tensor:
         B, T, D = x.shape
-        if self.cross and self.training and self.value_last and ctx.shape[1] > T:
-            return self._cross_value_last(x, ctx)
+        if self.cross:
+            factored = isinstance(ctx, FactoredTokens)
+            if self.value_last and (self.training or self.value_last_eval) and (factored or ctx.shape[1] > T):
+                return self._cross_value_last(x, ctx)
+            if factored:
+                ctx = ctx.materialize()
         src = ctx if self.cross else x
         q = self.q(x).view(B, T, self.h, self.hd).transpose(1, 2)
         k, v = self.kv(src).view(B, src.shape[1], 2, self.h, self.hd).permute(2, 0, 3, 1, 4)
@@ -103,26 +140,49 @@ class Attention(nn.Module):
         y = F.scaled_dot_product_attention(q, k, v)
         return self.out(y.transpose(1, 2).reshape(B, T, D))
 
-    def _cross_value_last(self, x: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+    def _cross_value_last(self, x: torch.Tensor, ctx: "torch.Tensor | FactoredTokens") -> torch.Tensor:
         """The same cross-attention, rearranged for a large batch of T action tokens attending to
         L >> T observation tokens (training, where the L x D x 2D key / value projection and the key
         norm on it were the largest cost of a step):
         - values after the weights: A_h (C W_vh^T + b_vh) = (A_h C) W_vh^T + b_vh (rows of A_h sum
           to 1), so H * T rows are projected instead of L;
         - the key norm as a scale on the logits: q.(k r_k g) = r_k (q g).k with r_k = 1/rms(k), so
-          no normalised copy of the L keys is made."""
+          no normalised copy of the L keys is made;
+        - with ``FactoredTokens`` (point tokens c = W f + b from features f of C < D channels), the
+          encoder's projection folded into the key and value maps: W_k c + b_k = (W_k W) f + (W_k b + b_k)
+          and A (C W_v^T) = (A F)(W_v W)^T + (A 1)(W_v b)^T, so the point tokens are never projected to D
+          and their keys cost C instead of D multiply-adds per output."""
         B, T, D = x.shape
-        L, H, hd = ctx.shape[1], self.h, self.hd
+        H, hd = self.h, self.hd
+        wk, bk, wv, bv = self.kv.weight[:D], self.kv.bias[:D], self.kv.weight[D:], self.kv.bias[D:]
         q = self.q_norm(self.q(x).view(B, T, H, hd).transpose(1, 2)) * (self.k_norm.weight * hd ** -0.5)
-        k = F.linear(ctx, self.kv.weight[:D], self.kv.bias[:D])  # (B, L, D): heads side by side
+        factored = isinstance(ctx, FactoredTokens)
+        if factored:
+            dense = ctx.dense
+            ks = [F.linear(ctx.feat, wk @ ctx.weight, wk @ ctx.bias + bk)]  # (B, Lp, D)
+            if dense is not None:
+                ks.insert(0, F.linear(dense, wk, bk))
+            k = torch.cat(ks, dim=1) if len(ks) > 1 else ks[0]
+        else:
+            dense = ctx
+            k = F.linear(ctx, wk, bk)  # (B, L, D): heads side by side
+        L = k.shape[1]
         r = torch.rsqrt(torch.linalg.vector_norm(k.view(B, L, H, hd), dim=-1).square() / hd + self.k_norm.eps)
         # every head's logits from one matmul against the keys as they lie: q block-diagonal over heads
         qb = (q.unsqueeze(3) * self._head_eye(H, q)).reshape(B, H * T, D)  # (B, H*T, H*hd)
         logits = torch.bmm(qb, k.transpose(1, 2)).view(B, H, T, L) * r.transpose(1, 2).unsqueeze(2)
         a = logits.softmax(dim=-1)
-        ac = torch.bmm(a.view(B, H * T, L), ctx).view(B, H, T, D)  # attention-weighted observation tokens
-        wv = self.kv.weight[D:].view(H, hd, D)
-        y = torch.einsum("bhtd,hed->bthe", ac, wv) + self.kv.bias[D:].view(H, hd)
+        y = bv.view(H, hd)
+        Ld = 0 if dense is None else dense.shape[1]
+        if dense is not None:  # attention-weighted observation tokens, then their values
+            ac = torch.bmm(a[..., :Ld].reshape(B, H * T, Ld), dense).view(B, H, T, D)
+            y = y + torch.einsum("bhtd,hed->bthe", ac, wv.view(H, hd, D))
+        if factored:
+            ap = a[..., Ld:]
+            C = ctx.feat.shape[-1]
+            af = torch.bmm(ap.reshape(B, H * T, L - Ld), ctx.feat).view(B, H, T, C)
+            y = y + torch.einsum("bhtc,hec->bthe", af, (wv @ ctx.weight).view(H, hd, C))
+            y = y + ap.sum(-1).transpose(1, 2).unsqueeze(-1) * (wv @ ctx.bias).view(H, hd)
         return self.out(y.reshape(B, T, D))
 
     @staticmethod

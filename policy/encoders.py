@@ -16,6 +16,7 @@ import torch
 import torch.nn as nn
 
 from .config import ModelConfig
+from .dit import FactoredTokens
 
 
 class PointCloudEncoder(nn.Module):
@@ -29,6 +30,10 @@ class PointCloudEncoder(nn.Module):
     points are the features of the full pass, and the autograd-free pass (as the teacher's and
     inference's whole pass) runs over cache-sized chunks of the batch. ``selected_backward = False``
     turns both off.
+
+    With ``factored`` (training, set with the other shortcuts) the tokens come back unprojected,
+    (B, S * K, C): token_proj is linear, so the cross-attention folds it into its own key and value
+    projections (``FactoredTokens``, policy/dit.py) and no (S * K) x C x D projection is made.
     """
 
     def __init__(self, hidden: tuple[int, ...], out_dim: int, num_tokens: int):
@@ -42,6 +47,7 @@ class PointCloudEncoder(nn.Module):
         self.token_proj = nn.Linear(i, out_dim)
         self.num_tokens = num_tokens
         self.selected_backward = True
+        self.factored = False
 
     def _token_index(self, N: int, device) -> torch.Tensor:
         K = min(self.num_tokens, N)
@@ -79,6 +85,8 @@ class PointCloudEncoder(nn.Module):
             pooled = f[:, :, :C].diagonal(dim1=2, dim2=3)  # channel c of the point that wins c
             tok_f = f[:, :, C:]
         g = self.global_proj(pooled)
+        if self.factored:  # the projection is left to the cross-attention (see the class doc)
+            return g, tok_f.flatten(1, 2)
         tok = self.token_proj(tok_f)  # (B, S, K, out)
         return g, tok.flatten(1, 2)
 
@@ -138,8 +146,11 @@ class ObsEncoder(nn.Module):
         self.fuse = nn.Sequential(nn.Linear(feat * cfg.n_obs_steps, D), nn.SiLU(), nn.Linear(D, D))
         self.n_obs_steps = cfg.n_obs_steps
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | FactoredTokens]:
+        """(c_obs, tokens). With the point-cloud encoder's ``factored`` on, the tokens are a
+        ``FactoredTokens``: the other tokens dense, the point tokens as features and token_proj."""
         globals_, tokens = [], []
+        pc_feat = None
         if hasattr(self, "state"):
             s = self.state(obs["agent_pos"])  # (B, S_obs, D)
             globals_.append(s)
@@ -147,7 +158,10 @@ class ObsEncoder(nn.Module):
         if hasattr(self, "pc"):
             g, t = self.pc(obs["point_cloud"])
             globals_.append(g)
-            tokens.append(t)
+            if self.pc.factored:
+                pc_feat = t
+            else:
+                tokens.append(t)
         if hasattr(self, "image"):
             g, t = self.image(obs["image"])
             globals_.append(g)
@@ -157,4 +171,7 @@ class ObsEncoder(nn.Module):
             globals_.append(la)
             tokens.append(la)
         g = torch.cat(globals_, dim=-1).flatten(1)  # (B, S_obs * feat)
-        return self.fuse(g), torch.cat(tokens, dim=1)
+        dense = torch.cat(tokens, dim=1) if tokens else None
+        if pc_feat is not None:
+            return self.fuse(g), FactoredTokens(dense, pc_feat, self.pc.token_proj.weight, self.pc.token_proj.bias)
+        return self.fuse(g), dense

@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch.profiler import record_function
 
 from .config import TrainConfig
+from .dit import repeat_tokens
 from .model import KoopmanFlowNet
 
 
@@ -149,7 +150,7 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
             if cfg.shortcuts and len(points) > 1:  # all of them as one batched call
                 k = len(points)
                 xs, ts, ds = (torch.cat(z) for z in zip(*points.values()))
-                te = dict(zip(points, _split(teacher.velocity(xs, ts, ds, torch.cat([tc] * k), torch.cat([ttok] * k)), n_ct, k)))
+                te = dict(zip(points, _split(teacher.velocity(xs, ts, ds, torch.cat([tc] * k), repeat_tokens(ttok, k)), n_ct, k)))
             else:
                 te = {name: teacher.velocity(x, t_, d, tc, ttok) for name, (x, t_, d) in points.items()}
             te2, te1 = te["t2"], te.get("anchor")

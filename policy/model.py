@@ -110,8 +110,20 @@ class KoopmanFlowNet(nn.Module):
         for mod in self.modules():
             if hasattr(mod, "selected_backward"):
                 mod.selected_backward = on
+            if hasattr(mod, "factored"):  # point tokens folded into the cross-attention (dit.FactoredTokens)
+                mod.factored = on
             if hasattr(mod, "value_last"):
                 mod.value_last = on
+        return self
+
+    def set_teacher_shortcuts(self, on: bool) -> "KoopmanFlowNet":
+        """The same rearrangements for the EMA teacher, which runs in eval mode under no_grad: the
+        value-last cross-attention and the folded point tokens there too. Training only: a model loaded
+        for inference keeps the plain path (off by default), so served actions do not change."""
+        self.set_training_shortcuts(on)
+        for mod in self.modules():
+            if hasattr(mod, "value_last_eval"):
+                mod.value_last_eval = on
         return self
 
     def fold_for_inference(self) -> "KoopmanFlowNet":

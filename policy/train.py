@@ -294,6 +294,7 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
     model = KoopmanFlowNet(mc, d.obs_spec, d.buf.action_dim).to(device).train()
     ema = EMA(model, tc.ema_max_decay, tc.ema_power)
     model.set_training_shortcuts(tc.shortcuts)
+    ema.model.set_teacher_shortcuts(tc.shortcuts)
     opt = make_optimizer(model, tc)
     run_cfg = {"config": config, "model": to_dict(mc), "train": to_dict(tc), "default_nfe": p.default_nfe,
                "data": _data_str(data), "obs_spec": d.obs_spec, "world_size": world}

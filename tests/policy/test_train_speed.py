@@ -1,12 +1,13 @@
 """The training shortcuts change no value and no gradient: the point-cloud encoder's selected-point
-backward, the value-last cross-attention and the batched teacher, each against the plain computation."""
+backward, the value-last cross-attention, the point tokens folded into it and the batched teacher,
+each against the plain computation."""
 
 import copy
 
 import torch
 
 from koopmanflow.policy.config import get_preset
-from koopmanflow.policy.dit import Attention
+from koopmanflow.policy.dit import Attention, FactoredTokens
 from koopmanflow.policy.ema import EMA
 from koopmanflow.policy.encoders import PointCloudEncoder
 from koopmanflow.policy.losses import fused_loss
@@ -78,6 +79,44 @@ def test_value_last_cross_attention_matches_sdpa():
     _close(out[True][3], out[False][3])
 
 
+def test_point_tokens_folded_into_the_cross_attention_match_the_projected_tokens():
+    torch.manual_seed(4)
+    att = Attention(32, 4, cross=True).train()
+    proj = torch.nn.Linear(12, 32)
+    x = torch.randn(3, 4, 32, requires_grad=True)
+    dense, feat = torch.randn(3, 2, 32, requires_grad=True), torch.randn(3, 16, 12, requires_grad=True)
+    w = torch.randn(3, 4, 32)
+    out = {}
+    for folded in (False, True):
+        for t in (x, dense, feat):
+            t.grad = None
+        att.zero_grad()
+        proj.zero_grad()
+        ctx = FactoredTokens(dense, feat, proj.weight, proj.bias)
+        y = att(x, ctx if folded else torch.cat([dense, proj(feat)], dim=1))
+        (y * w).sum().backward()
+        out[folded] = (y.detach(), x.grad.clone(), dense.grad.clone(), feat.grad.clone(), _grads(att) + _grads(proj))
+    for a, b in zip(out[True][:4], out[False][:4]):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    _close(out[True][4], out[False][4])
+    assert proj.weight.grad.abs().sum() > 0  # the folded projection still learns
+    # without dense tokens, and in eval mode (the plain path materialises the tokens)
+    ctx = FactoredTokens(None, feat, proj.weight, proj.bias)
+    torch.testing.assert_close(att(x, ctx), att(x, proj(feat)), rtol=1e-5, atol=1e-5)
+    att.eval()
+    torch.testing.assert_close(att(x, ctx), att.train()(x, proj(feat)), rtol=1e-5, atol=1e-5)
+
+
+def test_inference_keeps_the_plain_path_and_the_encoder_its_tokens():
+    p = get_preset("tiny")
+    model = KoopmanFlowNet(p.model, SPEC, 5).eval()
+    assert not any(getattr(m, "value_last_eval", False) or getattr(m, "factored", False) for m in model.modules())
+    obs = {"agent_pos": torch.randn(2, 2, 7), "point_cloud": torch.rand(2, 2, 64, 3)}
+    assert isinstance(model.encode_obs(obs)[1], torch.Tensor)
+    model.set_teacher_shortcuts(True)
+    assert isinstance(model.encode_obs(obs)[1], FactoredTokens)
+
+
 def _tiny_case(frozen: bool = True):
     """A trained-looking tiny model (non-zero readouts and gates, so every path carries gradient), its
     EMA teacher, a batch; with ``frozen`` the masks are frozen as after their warm-up."""
@@ -98,9 +137,10 @@ def test_fused_loss_with_and_without_shortcuts_agree():
     res = {}
     for on in (False, True):
         m = copy.deepcopy(model).set_training_shortcuts(on)
+        te = copy.deepcopy(teacher).set_teacher_shortcuts(on)  # as kf-train sets them
         tc = copy.deepcopy(p.train)
         tc.shortcuts = on
-        total, parts = fused_loss(m, teacher, obs, x1, tc, torch.Generator().manual_seed(3))
+        total, parts = fused_loss(m, te, obs, x1, tc, torch.Generator().manual_seed(3))
         total.backward()
         res[on] = (float(total.detach()), parts, _grads(m))
     assert abs(res[True][0] - res[False][0]) < 1e-5 * abs(res[False][0])
@@ -112,6 +152,8 @@ def test_the_compiled_training_step_gives_the_eager_loss_and_gradients():
     from koopmanflow.policy.train import LossModule
 
     p, model, teacher, obs, x1 = _tiny_case()
+    model.set_training_shortcuts(True)  # as kf-train runs it: the folded point tokens through both graphs
+    teacher.set_teacher_shortcuts(True)
     res = {}
     for compiled in (False, True):
         m = copy.deepcopy(model)
@@ -121,6 +163,8 @@ def test_the_compiled_training_step_gives_the_eager_loss_and_gradients():
     assert abs(res[True][0] - res[False][0]) < 1e-4 * abs(res[False][0])
     assert res[True][1].keys() == res[False][1].keys()
     _close(res[True][2], res[False][2], rtol=1e-3)
+    n_params = sum(1 for q in model.parameters() if q.requires_grad)
+    assert len(res[True][2]) == len(res[False][2]) == n_params  # the folded token projection gets its gradient
 
 
 def test_a_failing_compiler_falls_back_to_eager_with_one_warning(monkeypatch, capsys):
