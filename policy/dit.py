@@ -157,21 +157,21 @@ class Attention(nn.Module):
         wk, bk, wv, bv = self.kv.weight[:D], self.kv.bias[:D], self.kv.weight[D:], self.kv.bias[D:]
         q = self.q_norm(self.q(x).view(B, T, H, hd).transpose(1, 2)) * (self.k_norm.weight * hd ** -0.5)
         factored = isinstance(ctx, FactoredTokens)
+        dense = ctx.dense if factored else ctx
+        ks = [] if dense is None else [F.linear(dense, wk, bk)]  # (B, Ld, D): heads side by side
         if factored:
-            dense = ctx.dense
-            ks = [F.linear(ctx.feat, wk @ ctx.weight, wk @ ctx.bias + bk)]  # (B, Lp, D)
-            if dense is not None:
-                ks.insert(0, F.linear(dense, wk, bk))
-            k = torch.cat(ks, dim=1) if len(ks) > 1 else ks[0]
-        else:
-            dense = ctx
-            k = F.linear(ctx, wk, bk)  # (B, L, D): heads side by side
-        L = k.shape[1]
-        r = torch.rsqrt(torch.linalg.vector_norm(k.view(B, L, H, hd), dim=-1).square() / hd + self.k_norm.eps)
-        # every head's logits from one matmul against the keys as they lie: q block-diagonal over heads
+            ks.append(F.linear(ctx.feat, wk @ ctx.weight, wk @ ctx.bias + bk))  # (B, Lp, D)
+        # every head's logits from one matmul against the keys as they lie: q block-diagonal over heads;
+        # the key norm's 1 / rms per key and head as a scale on them (each group of keys on its own: no
+        # concatenated copy of the keys)
         qb = (q.unsqueeze(3) * self._head_eye(H, q)).reshape(B, H * T, D)  # (B, H*T, H*hd)
-        logits = torch.bmm(qb, k.transpose(1, 2)).view(B, H, T, L) * r.transpose(1, 2).unsqueeze(2)
-        a = logits.softmax(dim=-1)
+        logits = []
+        for k in ks:
+            Lk = k.shape[1]
+            r = torch.rsqrt(k.view(B, Lk, H, hd).square().mean(dim=-1) + self.k_norm.eps)  # (B, Lk, H)
+            logits.append(torch.bmm(qb, k.transpose(1, 2)).view(B, H, T, Lk) * r.transpose(1, 2).unsqueeze(2))
+        a = (torch.cat(logits, dim=-1) if len(logits) > 1 else logits[0]).softmax(dim=-1)
+        L = a.shape[-1]
         y = bv.view(H, hd)
         Ld = 0 if dense is None else dense.shape[1]
         if dense is not None:  # attention-weighted observation tokens, then their values
