@@ -56,3 +56,28 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
 def test_the_ladder_scripts_parse():
     for s in ("scripts/ladder.sh", "scripts/ablations.sh"):
         assert subprocess.run(["bash", "-n", str(ROOT / s)]).returncode == 0, s
+
+
+def test_the_bucket_summary_is_the_result_files(tmp_path):
+    """bench/bucket_summary.py: each figure and held-out MSE from its kf-eval file; a missing file is left out;
+    the committed results/bucket/new_expert.json is what the script makes from the committed files."""
+    import bucket_summary
+
+    root = tmp_path / "bucket"
+    _result(root / "8k" / "cfm-seen.json", 40)
+    data = json.loads((root / "8k" / "cfm-seen.json").read_text())
+    data.update(ever_success_rate=0.82, seed=100000, checkpoint={"training": {"steps": 8000, "config": "small:cfm",
+                                                                               "val_mse_nfe1": 0.000226}})
+    (root / "8k" / "cfm-seen.json").write_text(json.dumps(data))
+    runs = bucket_summary.summarise(root)["runs"]
+    cfm = runs["cfm, NFE 1, 8000 steps"]
+    assert cfm["seen"]["successes"] == 40 and cfm["val_mse_nfe1"] == 0.000226 and "unseen" not in cfm
+    assert "--config small:cfm --steps 8000" in cfm["train"]
+    committed = json.loads((ROOT / "results" / "bucket" / "new_expert.json").read_text())
+    import os
+    cwd = os.getcwd()
+    try:
+        os.chdir(ROOT)
+        assert bucket_summary.summarise() == committed
+    finally:
+        os.chdir(cwd)
