@@ -62,10 +62,8 @@ DATA = {
 }
 
 
-def figure(path: Path) -> dict | None:
-    if not path.exists():
-        return None
-    d = json.loads(path.read_text())
+def figure(path: Path, d: dict) -> dict:
+    """The figures of one kf-eval file ``d`` (read from ``path``)."""
     return {"successes": d["successes"], "episodes": d["episodes"], "success_rate": d["success_rate"],
             "ever_success_rate": d["ever_success_rate"], "nfe": d["nfe"], "seed": d["seed"],
             "instances": d.get("instances"), "file": str(path)}
@@ -77,11 +75,11 @@ def summarise(root: Path = R) -> dict:
         entry: dict = {"train": TRAIN.format(**r)}
         for part, f in r["files"].items():
             path = root / f"{f}.json"
-            fig = figure(path)
-            if fig is None:
+            if not path.exists():
                 continue
-            entry[part] = fig
-            training = json.loads(path.read_text()).get("checkpoint", {}).get("training", {})
+            d = json.loads(path.read_text())
+            entry[part] = figure(path, d)
+            training = d.get("checkpoint", {}).get("training", {})
             if training.get("steps") == r["steps"] and training.get("config") == r["cfg"]:  # the run's last checkpoint
                 for k in ("val_mse_nfe1", "val_mse_nfe10"):
                     if k in training:

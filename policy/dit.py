@@ -30,10 +30,6 @@ class FactoredTokens(NamedTuple):
     weight: torch.Tensor
     bias: torch.Tensor
 
-    @property
-    def length(self) -> int:
-        return self.feat.shape[1] + (0 if self.dense is None else self.dense.shape[1])
-
     def materialize(self) -> torch.Tensor:
         """The tokens as one (B, L, D) tensor, as the unfactored encoder returns them."""
         pts = F.linear(self.feat, self.weight, self.bias)
