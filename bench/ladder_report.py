@@ -8,6 +8,9 @@ default) and ``results/ablation/<task>-<variant>[-nfe<K>].json`` (scripts/ablati
 ``<task>-dec05-<variant>.json`` holds the ablations run around that earlier default); prints the tables as
 Markdown (success % over the episodes of each cell, the paper's figures beside them), writes their
 numbers with the file behind each cell to ``--json`` and a bar plot of the ladder to ``--png``.
+The MetaWorld cells trained with more seeds (``SEED=S scripts/ladder.sh``:
+``results/seeds/metaworld-<task>-<method>-seed<S>.json``; the ladder's own cell is seed 0) make a
+table of their own, each cell its seeds' success % and their mean.
 A cell without its file is "not run". Nothing here trains or evaluates.
 """
 
@@ -81,6 +84,52 @@ def ablations(results: Path) -> dict:
             if any(c is not None for c in rows.values()):
                 out[name] = rows
     return out
+
+
+SEED_METHODS = (("koopmanflow", "KoopmanFlow", 1), ("cfm", "cfm", 1), ("fm", "fm", 10))
+
+
+def seeds(results: Path) -> dict:
+    """{method label: {task: {"seeds": {seed: success %}, "files": [...], "mean": mean %}}} over the
+    MetaWorld cells: seed 0 is the ladder's cell, seeds S >= 1 their results/seeds files; a method
+    with no second seed anywhere is left out. ``"MetaWorld mean"``: the mean of the six tasks' means
+    when every task has the same number of seeds, else None."""
+    out = {}
+    for key, label, nfe in SEED_METHODS:
+        row = {}
+        for t in METAWORLD:
+            cells = {}
+            c0 = _cell(results / "ladder" / f"metaworld-{t}-{key}.json")
+            if c0 is not None:
+                cells[0] = c0
+            for f in sorted((results / "seeds").glob(f"metaworld-{t}-{key}-seed*.json")):
+                seed = f.stem.rsplit("-seed", 1)[1]
+                if seed.isdigit():
+                    cells[int(seed)] = _cell(f)
+            if cells:
+                pct = {k: cells[k]["success_pct"] for k in sorted(cells)}
+                row[t] = {"seeds": pct, "files": [cells[k]["file"] for k in sorted(cells)],
+                          "mean": round(sum(pct.values()) / len(pct), 1)}
+        if not any(len(c["seeds"]) > 1 for c in row.values()):
+            continue
+        counts = {len(row[t]["seeds"]) for t in METAWORLD if t in row}
+        full = len(row) == len(METAWORLD) and len(counts) == 1
+        row["MetaWorld mean"] = round(sum(row[t]["mean"] for t in METAWORLD) / len(METAWORLD), 1) if full else None
+        out[f"{label} NFE {nfe}"] = row
+    return out
+
+
+def markdown_seeds(sd: dict) -> str:
+    lines = ["| method | " + " | ".join(METAWORLD) + " | MetaWorld mean |", "| --- |" + " --- |" * (len(METAWORLD) + 1)]
+    for name, row in sd.items():
+        cells = []
+        for t in METAWORLD:
+            c = row.get(t)
+            cells.append("not run" if c is None else
+                         " / ".join(f"{v:g}" for v in c["seeds"].values()) + (f" ({c['mean']:g})" if len(c["seeds"]) > 1 else ""))
+        mean = row["MetaWorld mean"]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {'-' if mean is None else f'{mean:.1f}'} |")
+    return "\n".join(lines)
 
 
 def _fmt(c: dict | None) -> str:
@@ -174,12 +223,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default="results/ladder_summary.json")
     a = ap.parse_args(argv)
     results = Path(a.results)
-    lad, abl = ladder(results), ablations(results)
+    lad, abl, sd = ladder(results), ablations(results), seeds(results)
     print(markdown(lad, abl))
     print()
     print(markdown_compact(lad))
+    if sd:
+        print()
+        print("MetaWorld over training seeds (success % per seed, seed 0 first; the mean in brackets):")
+        print()
+        print(markdown_seeds(sd))
     if a.json:
-        Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "paper": PAPER}, indent=1) + "\n")
+        Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "paper": PAPER}, indent=1) + "\n")
     if a.png:
         plot(lad, Path(a.png))
     return 0

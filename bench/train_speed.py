@@ -10,8 +10,9 @@ round-robin (``--rounds`` rounds of ``--steps`` timed steps each, medians), so m
 - ``plain``: ``train.shortcuts=false``, the computation written out as the paper states it;
 - ``shortcuts``: the exact rearrangements (the selected-point backward of the point-cloud encoder and
   its autograd-free pass in cache-sized chunks, the value-last cross-attention with the point tokens'
-  projection folded into it, in the student and the EMA teacher, the teacher's two evaluations in one
-  call, fused AdamW), eager. The same values and gradients up to float rounding
+  projection folded into it and the self-attention over the T action tokens written out, in the
+  student and the EMA teacher, the teacher's two evaluations in one call, fused AdamW and a one-pass
+  EMA update), eager. The same values and gradients up to float rounding
   (tests/policy/test_train_speed.py);
 - ``default``: what kf-train runs at ``small``: the shortcuts and ``train.compile`` (torch.compile of
   the encoders and the velocity field of student and teacher; its compile time is ``warmup_s``);
@@ -86,7 +87,7 @@ class Variant:
         self.norm = Normalizer.fit({k: v[::10] for k, v in buf.data.items()})
         self.model = KoopmanFlowNet(mc, buf.obs_spec(), buf.action_dim).train().set_training_shortcuts(shortcuts)
         self.model.freeze_frequency_masks()  # the steady state of a run: the mask frozen after its warm-up
-        self.ema = EMA(self.model, self.tc.ema_max_decay, self.tc.ema_power)
+        self.ema = EMA(self.model, self.tc.ema_max_decay, self.tc.ema_power, fused=shortcuts)
         self.ema.model.set_teacher_shortcuts(shortcuts)  # as kf-train sets its teacher
         self.opt = make_optimizer(self.model, self.tc)
         self.loss_mod = LossModule(self.model, compiled=compiled)

@@ -118,6 +118,7 @@ class Attention(nn.Module):
         self.out = nn.Linear(D, D)
         self.value_last = True  # training: the rearranged cross-attention (see _cross_value_last)
         self.value_last_eval = False  # also in eval mode (the EMA teacher in training; not inference)
+        self.explicit_self = True  # training: self-attention over the T action tokens written out (_self_explicit)
 
     def forward(self, x: torch.Tensor, ctx: "torch.Tensor | FactoredTokens | None" = None) -> torch.Tensor:
         B, T, D = x.shape
@@ -133,8 +134,18 @@ class Attention(nn.Module):
         q, k = self.q_norm(q), self.k_norm(k)
         if not self.cross:
             q, k = rope(q), rope(k)
+            if self.explicit_self and self.value_last and (self.training or self.value_last_eval):
+                return self.out(self._self_explicit(q, k, v).transpose(1, 2).reshape(B, T, D))
         y = F.scaled_dot_product_attention(q, k, v)
         return self.out(y.transpose(1, 2).reshape(B, T, D))
+
+    @staticmethod
+    def _self_explicit(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """softmax(q k^T / sqrt(hd)) v written out: the function of scaled_dot_product_attention. In
+        training, over the T = horizon action tokens, the (T x T) logits are tiny and the compiled step
+        fuses them with the ops around them; the fused kernel's forward and backward took ~8% of a
+        ``small`` step on 2 CPU cores (148 against 136 ms at batch 128, measured in one process)."""
+        return (q @ k.transpose(-1, -2) * q.shape[-1] ** -0.5).softmax(dim=-1) @ v
 
     def _cross_value_last(self, x: torch.Tensor, ctx: "torch.Tensor | FactoredTokens") -> torch.Tensor:
         """The same cross-attention, rearranged for a large batch of T action tokens attending to

@@ -104,7 +104,7 @@ class KoopmanFlowNet(nn.Module):
 
     def set_training_shortcuts(self, on: bool) -> "KoopmanFlowNet":
         """Turn the exact training rearrangements on (default) or off: the point-cloud encoder's
-        selected-point backward and the value-last cross-attention. Either way the values and gradients
+        selected-point backward, the value-last cross-attention and the self-attention written out. Either way the values and gradients
         are the same up to float rounding (tests/policy/test_train_speed.py); off is the plain
         computation, kept for checking and for bench/train_speed.py's baseline."""
         for mod in self.modules():

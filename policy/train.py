@@ -292,7 +292,7 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
     out.mkdir(parents=True, exist_ok=True)
     d = _load_data(data, obs_keys, p)
     model = KoopmanFlowNet(mc, d.obs_spec, d.buf.action_dim).to(device).train()
-    ema = EMA(model, tc.ema_max_decay, tc.ema_power)
+    ema = EMA(model, tc.ema_max_decay, tc.ema_power, fused=tc.shortcuts)
     model.set_training_shortcuts(tc.shortcuts)
     ema.model.set_teacher_shortcuts(tc.shortcuts)
     opt = make_optimizer(model, tc)

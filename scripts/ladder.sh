@@ -8,6 +8,8 @@
 # Two may run at once, one per core (SET="model.alpha=0.8 train.num_threads=1" in each: two 1-thread
 # runs gave 1.3x the throughput of one 2-thread run here); a cell another one holds is skipped.
 #   TASKS="metaworld-drawer-open dexart-laptop" METHODS="koopmanflow cfm fm" STEPS=3000 scripts/ladder.sh
+# SEED=S (> 0) trains the same cells with kf-train --seed S (which also picks the held-out demo):
+# runs/seed<S>/<task>-<method>, results/seeds/<task>-<method>[-<instances>]-seed<S>.json; the ladder is seed 0.
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false
@@ -20,7 +22,10 @@ SET=${SET:-"model.alpha=0.8"}                           # every task (docs/model
 SET_DEXART=${SET_DEXART:-"train.state_noise=0.15"}      # dexart's absolute base targets (docs/training.md)
 NICE=${NICE:-nice -n 5}
 TRAIN_ARGS=${TRAIN_ARGS:-}                              # more kf-train flags, e.g. "--keep-every 1000"
-mkdir -p data runs/ladder results/ladder
+SEED=${SEED:-0}
+runs=runs/ladder results=results/ladder suffix=""
+[ "$SEED" = 0 ] || { runs=runs/seed$SEED results=results/seeds suffix=-seed$SEED; }
+mkdir -p data "$runs" "$results"
 
 demos_for() {  # the paper's demonstration counts: 10 for MetaWorld and Adroit, 100 for DexArt
   case "$1" in dexart-*) echo 100 ;; *) echo 10 ;; esac
@@ -34,7 +39,7 @@ for task in $TASKS; do
     --out "$data" --seed 1000
   for method in $METHODS; do
     cfg=$CONFIG; [ "$method" = koopmanflow ] || cfg=$CONFIG:$method
-    run=runs/ladder/$task-$method
+    run=$runs/$task-$method
     sets=(); for s in $SET; do sets+=(--set "$s"); done
     case "$task" in dexart-*) for s in $SET_DEXART; do sets+=(--set "$s"); done ;; esac
     mkdir -p "$(dirname "$run")"
@@ -44,17 +49,17 @@ for task in $TASKS; do
     trap 'rmdir "$run.lock" 2>/dev/null || true' EXIT
     if [ ! -f "$run/done" ]; then
       stage "train $task $method" $NICE "$BIN/kf-train" --data "$data" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
-        --name "$task-$method" --out "$run" --no-progress $TRAIN_ARGS
+        --seed "$SEED" --name "$task-$method$suffix" --out "$run" --no-progress $TRAIN_ARGS
       touch "$run/done"
     fi
     insts=seen; case "$task" in dexart-*) insts="seen unseen" ;; esac
     for inst in $insts; do
-      out=results/ladder/$task-$method.json; iflag=()
-      case "$task" in dexart-*) out=results/ladder/$task-$method-$inst.json; iflag=(--instances "$inst") ;; esac
+      out=$results/$task-$method$suffix.json; iflag=()
+      case "$task" in dexart-*) out=$results/$task-$method-$inst$suffix.json; iflag=(--instances "$inst") ;; esac
       [ -f "$out" ] || stage "eval $task $method $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$task" \
         --episodes "$EPISODES" "${iflag[@]}" --json "$out" --no-progress
     done
     rmdir "$run.lock"
   done
 done
-echo "ladder done: results/ladder/"
+echo "ladder done: $results/"

@@ -53,6 +53,26 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
     assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_the_seed_table_gathers_each_cells_seeds(tmp_path):
+    res = tmp_path / "results"
+    for i, t in enumerate(ladder_report.METAWORLD):
+        _result(res / "ladder" / f"metaworld-{t}-koopmanflow.json", 40 + i)
+        _result(res / "ladder" / f"metaworld-{t}-cfm.json", 30)
+        _result(res / "seeds" / f"metaworld-{t}-koopmanflow-seed1.json", 30 + i)
+    _result(res / "seeds" / "metaworld-plate-slide-cfm-seed1.json", 40)
+    _result(res / "ladder" / "metaworld-plate-slide-fm.json", 10)  # fm: no second seed, no row
+    sd = ladder_report.seeds(res)
+    assert set(sd) == {"KoopmanFlow NFE 1", "cfm NFE 1"}
+    kf = sd["KoopmanFlow NFE 1"]
+    assert kf["drawer-open"]["seeds"] == {0: 80.0, 1: 60.0} and kf["drawer-open"]["mean"] == 70.0
+    assert kf["MetaWorld mean"] == 75.0  # (85 + 65) / 2 over the six tasks
+    cfm = sd["cfm NFE 1"]
+    assert cfm["plate-slide"]["mean"] == 70.0 and cfm["MetaWorld mean"] is None  # one task has two seeds, five one
+    md = ladder_report.markdown_seeds(sd)
+    assert "| KoopmanFlow NFE 1 | 80 / 60 (70) |" in md and "| cfm NFE 1 | 60 | 60 | 60 | 60 / 80 (70) |" in md
+    assert md.splitlines()[-1].endswith("| - |")
+
+
 def test_the_ladder_scripts_parse():
     for s in ("scripts/ladder.sh", "scripts/ablations.sh"):
         assert subprocess.run(["bash", "-n", str(ROOT / s)]).returncode == 0, s

@@ -79,6 +79,45 @@ def test_value_last_cross_attention_matches_sdpa():
     _close(out[True][3], out[False][3])
 
 
+def test_explicit_self_attention_matches_sdpa(monkeypatch):
+    torch.manual_seed(4)
+    att = Attention(32, 4, cross=False)
+    x, w = torch.randn(5, 4, 32, requires_grad=True), torch.randn(5, 4, 32)
+    out = {}
+    for explicit in (False, True):  # the fused kernel against softmax(q k^T / sqrt(hd)) v written out
+        att.train().explicit_self = explicit
+        att.zero_grad()
+        x.grad = None
+        y = att(x)
+        (y * w).sum().backward()
+        out[explicit] = (y.detach(), x.grad.clone(), _grads(att))
+    torch.testing.assert_close(out[True][0], out[False][0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out[True][1], out[False][1], rtol=1e-5, atol=1e-6)
+    _close(out[True][2], out[False][2])
+    calls = []
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", lambda *a, **k: calls.append(1) or sdpa(*a, **k))
+    with torch.no_grad():
+        att(x)  # training: written out
+        assert calls == []
+        att.eval()(x)  # inference keeps the fused kernel
+        assert calls == [1]
+
+
+def test_the_fused_ema_update_is_the_scaled_sum():
+    torch.manual_seed(5)
+    net = torch.nn.Sequential(torch.nn.Linear(6, 8), torch.nn.LayerNorm(8), torch.nn.Linear(8, 3))
+    plain, fused = EMA(net), EMA(net, fused=True)
+    for _ in range(4):
+        with torch.no_grad():
+            for prm in net.parameters():
+                prm.add_(torch.randn_like(prm))
+        assert plain.update(net) == fused.update(net)
+    for a, b in zip(plain.model.parameters(), fused.model.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+    assert any((a - b).abs().max() > 0 for a, b in zip(plain.model.parameters(), net.parameters()))
+
+
 def test_point_tokens_folded_into_the_cross_attention_match_the_projected_tokens():
     torch.manual_seed(4)
     att = Attention(32, 4, cross=True).train()
