@@ -20,7 +20,36 @@ from __future__ import annotations
 import torch
 
 
-def _pinv_rows(X: torch.Tensor, lam: float, solver: str = "gram") -> torch.Tensor:
+def spd_solve(G: torch.Tensor, R: torch.Tensor, unrolled: bool = False) -> torch.Tensor:
+    """G^-1 R for a batch of symmetric positive definite G (..., m, m) and R (..., m, k): a Cholesky
+    solve. G's eigenvalues are >= lambda > 0, so it cannot fail on finite input (unchecked: no host sync).
+
+    With ``unrolled`` (training, ``train.shortcuts``; inference keeps torch's batched Cholesky), m <= 4
+    (the windows at small T: m = tau_w - 1 = 3 at T = 4) is written out entry by entry, G = L L^T
+    then two triangular substitutions, as elementwise products over the batch that torch.compile fuses
+    with the ops around them and autograd differentiates as such (ours: on 2 CPU cores the DMD's
+    forward and backward at batch 128 took ~1 ms against 3.2 ms through the batched LAPACK calls);
+    the same algorithm, so as stable on the near-singular windows of slowly moving latents. Larger m:
+    torch's batched Cholesky."""
+    m = G.shape[-1]
+    if m > 4 or not unrolled:
+        return torch.cholesky_solve(R, torch.linalg.cholesky_ex(G, check_errors=False)[0])
+    g = lambda i, j: G[..., i, j].unsqueeze(-1)  # noqa: E731  (..., 1), broadcast over R's columns
+    L: dict[tuple[int, int], torch.Tensor] = {}
+    for j in range(m):
+        L[j, j] = torch.sqrt(g(j, j) - sum((L[j, k] ** 2 for k in range(j)), torch.zeros_like(g(j, j))))
+        for i in range(j + 1, m):
+            L[i, j] = (g(i, j) - sum((L[i, k] * L[j, k] for k in range(j)), torch.zeros_like(g(i, j)))) / L[j, j]
+    y: list[torch.Tensor] = []
+    for i in range(m):  # L y = R
+        y.append((R[..., i, :] - sum((L[i, k] * y[k] for k in range(i)), torch.zeros_like(R[..., i, :]))) / L[i, i])
+    x: list[torch.Tensor | None] = [None] * m
+    for i in reversed(range(m)):  # L^T x = y
+        x[i] = (y[i] - sum((L[k, i] * x[k] for k in range(i + 1, m)), torch.zeros_like(y[i]))) / L[i, i]
+    return torch.stack(x, dim=-2)
+
+
+def _pinv_rows(X: torch.Tensor, lam: float, solver: str = "gram", unrolled: bool = False) -> torch.Tensor:
     """A = (X^T X + lam I)^-1 X^T (..., m, d) in float64, so that K_loc = Y A.
 
     gram: an m x m solve of the Gram system (X^T X + lam I is positive definite, eigenvalues >= lam,
@@ -31,9 +60,7 @@ def _pinv_rows(X: torch.Tensor, lam: float, solver: str = "gram") -> torch.Tenso
         Xt = Xd.transpose(-1, -2)
         G = Xt @ Xd
         G.diagonal(dim1=-2, dim2=-1).add_(lam)  # + lam I, without building I on every call
-        # G is symmetric positive definite (eigenvalues >= lam > 0), so the LU solve cannot fail on
-        # finite input: skip solve's per-call error checks (a host sync each, a fifth of the DMD at batch 1)
-        return torch.linalg.solve_ex(G, Xt, check_errors=False)[0]
+        return spd_solve(G, Xt, unrolled)  # G is symmetric positive definite (eigenvalues >= lam > 0)
     if solver == "svd":
         U, s, Vh = torch.linalg.svd(Xd, full_matrices=False)
         return Vh.transpose(-1, -2) @ ((s / (s * s + lam)).unsqueeze(-1) * U.transpose(-1, -2))
@@ -79,7 +106,7 @@ def _onestep_index(T: int, w: int, device) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = "gram",
-                  step: str = "onestep") -> torch.Tensor:
+                  step: str = "onestep", unrolled: bool = False) -> torch.Tensor:
     """Pass every step's latent through its local Koopman operator K_loc(W(tau)) (Eq. 4).
 
     Z: (B, T, d) latents Z_tau = E_var(x_var^(tau)). Two readouts (ours; the paper writes
@@ -108,7 +135,7 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
         K_loc x_j = Y G^-1 X^T X e_j = Y G^-1 (G - lambda I) e_j = y_j - lambda (Y G^-1) e_j,
 
     so out[:, tau] = z_tau - lambda (G^-1 Y^T)[j, :]: one solve against Y^T and a subtraction (exact
-    algebra; a third of the ops, which is what costs at batch 1).
+    algebra; a third of the ops, which is what costs at batch 1). ``unrolled``: see ``spd_solve``.
     """
     if step not in ("onestep", "advance", "identity"):
         raise ValueError(f"step must be 'onestep', 'advance' or 'identity', got {step!r}")
@@ -125,8 +152,7 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
             Xr, Yr = win[..., :-1, :], win[..., 1:, :]
         G = Xr @ Xr.transpose(-1, -2)
         G.diagonal(dim1=-2, dim2=-1).add_(lam)
-        # G is symmetric positive definite (eigenvalues >= lam): a Cholesky solve, unchecked (no host sync)
-        R = torch.cholesky_solve(Yr, torch.linalg.cholesky_ex(G, check_errors=False)[0])  # G^-1 Y^T
+        R = spd_solve(G, Yr, unrolled)  # G^-1 Y^T; G is symmetric positive definite (eigenvalues >= lam)
         if T > tau_w:
             s, j = _onestep_index(T, w, Z.device)
             R = R[:, s, j]  # (B, T - 1, d): the row of step tau's window that holds z_tau
@@ -135,7 +161,7 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
     X, Y = win[..., :-1], win[..., 1:]
     # the m x m solve runs in float64; A = (X^T X + lam I)^-1 X^T is bounded (its singular values are
     # s / (s^2 + lam) <= 1 / (2 sqrt(lam)) ~ 16), so applying it in Z's dtype loses nothing that matters
-    A = _pinv_rows(X, lam, solver).to(Z.dtype)  # (B, n_win, m, d)
+    A = _pinv_rows(X, lam, solver, unrolled).to(Z.dtype)  # (B, n_win, m, d)
     src = Z if step == "advance" else torch.cat([Z[:, :1], Z[:, :-1]], dim=1)  # z fed at each tau
     if win.shape[1] == 1:  # T <= tau_w: every step uses the one window
         out = (Y[:, 0] @ (A[:, 0] @ src.transpose(1, 2))).transpose(1, 2)  # (B, T, d)

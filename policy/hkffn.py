@@ -81,14 +81,18 @@ class FourierFilter(nn.Module):
         self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T))
         self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
         self._frozen = False  # the buffer's value as a Python bool: no tensor read per call (torch.compile)
+        self.cache_projector = False  # training (set_training_shortcuts): P built once the mask is frozen
+        self._P: torch.Tensor | None = None
 
     def freeze(self) -> None:
         self.frozen.fill_(True)
         self._frozen = True
+        self._P = None
 
     def _load_from_state_dict(self, *args, **kwargs):
         super()._load_from_state_dict(*args, **kwargs)
         self._frozen = bool(self.frozen)
+        self._P = None
 
     @torch.compiler.disable  # runs eagerly under train.compile: its step count would recompile every step
     @torch.no_grad()
@@ -108,10 +112,22 @@ class FourierFilter(nn.Module):
         spec = torch.fft.rfft(eye, dim=0) * self.mask.view(-1, 1)
         return torch.fft.irfft(spec, n=self.T, dim=0).to(dtype=dtype, device=device or self.mask.device)
 
+    def _frozen_projector(self, dtype: torch.dtype, device) -> torch.Tensor:
+        """``projector()`` of the frozen mask, built once (ours: the FFTs of building it took ~1 ms a
+        call on 2 CPU cores, twice a training step); rebuilt after ``freeze`` or a load."""
+        if self._P is None or self._P.dtype != dtype or self._P.device != device:
+            with torch.no_grad():
+                self._P = self.projector(dtype, device)
+        return self._P
+
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.training and not self._frozen:
             self.update(torch.fft.rfft(h.detach().float(), dim=1))  # (B, T//2+1, D)
-        x_inv = self.projector(h.dtype, h.device) @ h
+        if self.cache_projector and self._frozen:
+            P = self._frozen_projector(h.dtype, h.device)
+        else:
+            P = self.projector(h.dtype, h.device)
+        x_inv = P @ h
         return x_inv, h - x_inv
 
 
@@ -176,10 +192,11 @@ class VariantBranch(nn.Module):
         self.E_var = Lift(D, D, d)
         self.D_var = Lift(d, D, D)
         self.tau_w, self.lam, self.solver, self.step = tau_w, lam, solver, step
+        self.unrolled_solve = False  # training (set_training_shortcuts): dmd.spd_solve written out
 
     def forward(self, x_var: torch.Tensor) -> torch.Tensor:
         Z = self.E_var(x_var)  # (B, T, d): Z_tau = E_var(x_var^(tau))
-        return self.D_var(localized_dmd(Z, self.tau_w, self.lam, self.solver, self.step))
+        return self.D_var(localized_dmd(Z, self.tau_w, self.lam, self.solver, self.step, self.unrolled_solve))
 
 
 class HybridKoopmanFFN(nn.Module):

@@ -104,7 +104,8 @@ class KoopmanFlowNet(nn.Module):
 
     def set_training_shortcuts(self, on: bool) -> "KoopmanFlowNet":
         """Turn the exact training rearrangements on (default) or off: the point-cloud encoder's
-        selected-point backward, the value-last cross-attention and the self-attention written out. Either way the values and gradients
+        selected-point backward, the value-last cross-attention, the self-attention and the DMD's small
+        solves written out, the frozen frequency mask's projector built once. Either way the values and gradients
         are the same up to float rounding (tests/policy/test_train_speed.py); off is the plain
         computation, kept for checking and for bench/train_speed.py's baseline."""
         for mod in self.modules():
@@ -114,6 +115,10 @@ class KoopmanFlowNet(nn.Module):
                 mod.factored = on
             if hasattr(mod, "value_last"):
                 mod.value_last = on
+            if hasattr(mod, "unrolled_solve"):  # the DMD's small Cholesky solves written out (dmd.spd_solve)
+                mod.unrolled_solve = on
+            if hasattr(mod, "cache_projector"):  # the frozen frequency mask's projector built once
+                mod.cache_projector = on
         return self
 
     def set_teacher_shortcuts(self, on: bool) -> "KoopmanFlowNet":

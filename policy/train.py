@@ -340,6 +340,7 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
     for step in it:
         if step == mask_warmup or (step > mask_warmup and step == start):
             _freeze_masks(model, alpha_warn=rank == 0)
+            ema.model.freeze_frequency_masks()  # the teacher's masks: copies of the student's, frozen with them
         total, parts, grad_norm = train_step(loss_mod, model, ema, opt, d.train_sampler, norm, tc, step, rank, device)
         sched.step()
         for k, v in {"loss": float(total.detach()), **parts}.items():

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from koopmanflow.policy.dmd import apply_k_loc, k_loc, k_loc_naive, localized_dmd, window_starts
+from koopmanflow.policy.dmd import apply_k_loc, k_loc, k_loc_naive, localized_dmd, spd_solve, window_starts
 
 
 def _rel(a, b):
@@ -91,3 +91,30 @@ def test_localized_dmd_gradients_flow_and_are_finite():
     Z = torch.randn(3, 4, 16, requires_grad=True)
     localized_dmd(Z, 4, 1e-3).pow(2).sum().backward()
     assert torch.isfinite(Z.grad).all() and Z.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("unrolled", [False, True])
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 5])
+def test_spd_solve_matches_a_general_solve_with_its_gradient(m, unrolled):
+    """The Cholesky solve, written out (m <= 4, ``unrolled``) or torch's, against torch.linalg.solve,
+    also on a window whose Gram matrix is near singular (repeated states, lambda 1e-3), and its gradients."""
+    g = torch.Generator().manual_seed(10 + m)
+    X = torch.randn(6, 50, m, generator=g, dtype=torch.float64) * 5
+    X[0] = X[0, :, :1].repeat(1, m)  # rank 1: eigenvalues of G down to lambda
+    G = X.transpose(-1, -2) @ X + 1e-3 * torch.eye(m, dtype=torch.float64)
+    R = torch.randn(6, m, 7, generator=g, dtype=torch.float64)
+    ref = torch.linalg.solve(G, R)
+    assert _rel(spd_solve(G, R, unrolled), ref) < 1e-9
+    assert _rel(spd_solve(G[0], R[0], unrolled), ref[0]) < 1e-9  # the near-singular window alone
+    Gs = G[1:3].clone().requires_grad_()
+    Rs = R[1:3].clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda a, b: spd_solve((a + a.transpose(-1, -2)) / 2, b, unrolled), (Gs, Rs))
+
+
+def test_the_unrolled_solve_gives_the_dmd_of_the_batched_one():
+    g = torch.Generator().manual_seed(20)
+    base = torch.randn(8, 1, 32, generator=g)
+    Z = base + 0.01 * torch.randn(8, 4, 32, generator=g)  # slowly moving latents: near-singular windows
+    for step in ("onestep", "advance"):
+        a, b = localized_dmd(Z, 4, 1e-3, step=step), localized_dmd(Z, 4, 1e-3, step=step, unrolled=True)
+        assert _rel(b, a) < 1e-6, step

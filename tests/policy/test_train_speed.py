@@ -118,6 +118,32 @@ def test_the_fused_ema_update_is_the_scaled_sum():
     assert any((a - b).abs().max() > 0 for a, b in zip(plain.model.parameters(), net.parameters()))
 
 
+def test_the_frozen_projector_is_built_once_and_dropped_with_the_mask():
+    from koopmanflow.policy.hkffn import FourierFilter
+
+    torch.manual_seed(6)
+    f = FourierFilter(8, alpha=0.7).train()
+    h = torch.randn(3, 8, 5)
+    f(h)  # not frozen: the spectrum moves the mask, no cache
+    assert f._P is None
+    f.cache_projector = True
+    f.freeze()
+    a = f(h)
+    P = f._P
+    assert P is not None
+    f(h)
+    assert f._P is P  # built once
+    f.cache_projector = False
+    torch.testing.assert_close(a, f(h))  # the same split as the projector built per call
+    state = f.state_dict()
+    state["mask"] = torch.zeros_like(state["mask"])
+    state["mask"][0] = True
+    f.cache_projector = True
+    f.load_state_dict(state)
+    assert f._P is None  # a load drops the cache
+    torch.testing.assert_close(f(h)[0], h.mean(dim=1, keepdim=True).expand_as(h))  # DC only: the mean over tau
+
+
 def test_point_tokens_folded_into_the_cross_attention_match_the_projected_tokens():
     torch.manual_seed(4)
     att = Attention(32, 4, cross=True).train()
@@ -149,7 +175,8 @@ def test_point_tokens_folded_into_the_cross_attention_match_the_projected_tokens
 def test_inference_keeps_the_plain_path_and_the_encoder_its_tokens():
     p = get_preset("tiny")
     model = KoopmanFlowNet(p.model, SPEC, 5).eval()
-    assert not any(getattr(m, "value_last_eval", False) or getattr(m, "factored", False) for m in model.modules())
+    assert not any(getattr(m, "value_last_eval", False) or getattr(m, "factored", False)
+                   or getattr(m, "unrolled_solve", False) for m in model.modules())
     obs = {"agent_pos": torch.randn(2, 2, 7), "point_cloud": torch.rand(2, 2, 64, 3)}
     assert isinstance(model.encode_obs(obs)[1], torch.Tensor)
     model.set_teacher_shortcuts(True)
