@@ -79,8 +79,9 @@ def ablations(results: Path) -> dict:
             rows = {label: _cell(results / "ablation" / f"{task}-{prefix}{v}.json") for v, label in table}
             if not prefix and rows[DEC_ROW] is None:
                 rows[DEC_ROW] = _cell(results / "ablation" / f"{task}-dec05-full.json")
-            for k in (2, 5, 10):
-                rows[f"KoopmanFlow NFE {k}"] = _cell(results / "ablation" / f"{task}-{prefix}full-nfe{k}.json")
+            nfe = {f"KoopmanFlow NFE {k}": _cell(results / "ablation" / f"{task}-{prefix}full-nfe{k}.json") for k in (2, 5, 10)}
+            if any(c is not None for c in nfe.values()):  # the NFE sweep where it was run
+                rows.update(nfe)
             if any(c is not None for c in rows.values()):
                 out[name] = rows
     return out

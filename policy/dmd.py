@@ -34,19 +34,27 @@ def spd_solve(G: torch.Tensor, R: torch.Tensor, unrolled: bool = False) -> torch
     m = G.shape[-1]
     if m > 4 or not unrolled:
         return torch.cholesky_solve(R, torch.linalg.cholesky_ex(G, check_errors=False)[0])
-    g = lambda i, j: G[..., i, j].unsqueeze(-1)  # noqa: E731  (..., 1), broadcast over R's columns
+
+    def g(i: int, j: int) -> torch.Tensor:  # G_ij as (..., 1), broadcast over R's columns
+        return G[..., i, j].unsqueeze(-1)
+
+    def minus(a: torch.Tensor, terms: list[torch.Tensor]) -> torch.Tensor:  # a - sum(terms)
+        for t in terms:
+            a = a - t
+        return a
+
     L: dict[tuple[int, int], torch.Tensor] = {}
-    for j in range(m):
-        L[j, j] = torch.sqrt(g(j, j) - sum((L[j, k] ** 2 for k in range(j)), torch.zeros_like(g(j, j))))
+    for j in range(m):  # G = L L^T
+        L[j, j] = torch.sqrt(minus(g(j, j), [L[j, k] ** 2 for k in range(j)]))
         for i in range(j + 1, m):
-            L[i, j] = (g(i, j) - sum((L[i, k] * L[j, k] for k in range(j)), torch.zeros_like(g(i, j)))) / L[j, j]
+            L[i, j] = minus(g(i, j), [L[i, k] * L[j, k] for k in range(j)]) / L[j, j]
     y: list[torch.Tensor] = []
     for i in range(m):  # L y = R
-        y.append((R[..., i, :] - sum((L[i, k] * y[k] for k in range(i)), torch.zeros_like(R[..., i, :]))) / L[i, i])
-    x: list[torch.Tensor | None] = [None] * m
+        y.append(minus(R[..., i, :], [L[i, k] * y[k] for k in range(i)]) / L[i, i])
+    x: dict[int, torch.Tensor] = {}
     for i in reversed(range(m)):  # L^T x = y
-        x[i] = (y[i] - sum((L[k, i] * x[k] for k in range(i + 1, m)), torch.zeros_like(y[i]))) / L[i, i]
-    return torch.stack(x, dim=-2)
+        x[i] = minus(y[i], [L[k, i] * x[k] for k in range(i + 1, m)]) / L[i, i]
+    return torch.stack([x[i] for i in range(m)], dim=-2)
 
 
 def _pinv_rows(X: torch.Tensor, lam: float, solver: str = "gram", unrolled: bool = False) -> torch.Tensor:
