@@ -68,7 +68,11 @@ def _pinv_rows(X: torch.Tensor, lam: float, solver: str = "gram", unrolled: bool
         Xt = Xd.transpose(-1, -2)
         G = Xt @ Xd
         G.diagonal(dim1=-2, dim2=-1).add_(lam)  # + lam I, without building I on every call
-        return spd_solve(G, Xt, unrolled)  # G is symmetric positive definite (eigenvalues >= lam > 0)
+        if unrolled:  # G is symmetric positive definite (eigenvalues >= lam > 0)
+            return spd_solve(G, Xt, unrolled=True)
+        # the LU solve cannot fail on finite input either: skip solve's per-call error checks (a host
+        # sync each, a fifth of the DMD at batch 1)
+        return torch.linalg.solve_ex(G, Xt, check_errors=False)[0]
     if solver == "svd":
         U, s, Vh = torch.linalg.svd(Xd, full_matrices=False)
         return Vh.transpose(-1, -2) @ ((s / (s * s + lam)).unsqueeze(-1) * U.transpose(-1, -2))
