@@ -105,9 +105,9 @@ class KoopmanFlowNet(nn.Module):
     def set_training_shortcuts(self, on: bool) -> "KoopmanFlowNet":
         """Turn the exact training rearrangements on (default) or off: the point-cloud encoder's
         selected-point backward, the value-last cross-attention, the self-attention and the DMD's small
-        solves written out, the frozen frequency mask's projector built once. Either way the values and gradients
-        are the same up to float rounding (tests/policy/test_train_speed.py); off is the plain
-        computation, kept for checking and for bench/train_speed.py's baseline."""
+        solves written out, the frozen frequency mask's projector built once. Either way the values and
+        gradients are the same up to float rounding (tests/policy/test_train_speed.py); off is the
+        plain computation, kept for checking and for bench/train_speed.py's baseline."""
         for mod in self.modules():
             if hasattr(mod, "selected_backward"):
                 mod.selected_backward = on
