@@ -239,16 +239,29 @@ def _distributed(device: str) -> tuple[int, int, str]:
     return world, rank, device
 
 
-def _load_data(data, obs_keys, p: Preset) -> _Data:
+def _load_data(data, obs_keys, p: Preset, val_data=None) -> _Data:
+    """The run's demonstrations. With ``val_data`` (other demonstrations of the same env), every episode of
+    ``data`` trains and the held-out error is measured on ``val_data``; without it a ``train.val_fraction`` of
+    the episodes is held out."""
     tc, mc = p.train, p.model
     buf = load_replay_buffers(data, obs_keys)
     if tc.shift_aug > 0 and buf.translation is None:
         raise DatasetError(f"train.shift_aug={tc.shift_aug} needs the dataset's translation spec (attrs 'translation', "
                            f"written by kf-collect for envs with a translation_spec()); {_data_str(data)} has none "
                            "(or one of its files has none): collect again, or train with train.shift_aug=0")
-    train_eps, val_eps = split_episodes(buf.n_episodes, tc.val_fraction, tc.seed)
-    train_sampler = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
-    val_sampler = SequenceSampler(buf, val_eps if len(val_eps) else train_eps, mc.n_obs_steps, mc.horizon)
+    if val_data:
+        vbuf = load_replay_buffers(val_data, obs_keys)
+        if vbuf.obs_spec() != buf.obs_spec() or vbuf.action_dim != buf.action_dim:
+            raise DatasetError(f"--val-data {_data_str(val_data)} holds observations {vbuf.obs_spec()} and "
+                               f"{vbuf.action_dim}-d actions, --data {_data_str(data)} {buf.obs_spec()} and "
+                               f"{buf.action_dim}-d actions: the validation demonstrations must come from the same env")
+        train_eps, val_eps = np.arange(buf.n_episodes), np.arange(vbuf.n_episodes)
+        train_sampler = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
+        val_sampler = SequenceSampler(vbuf, val_eps, mc.n_obs_steps, mc.horizon)
+    else:
+        train_eps, val_eps = split_episodes(buf.n_episodes, tc.val_fraction, tc.seed)
+        train_sampler = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
+        val_sampler = SequenceSampler(buf, val_eps if len(val_eps) else train_eps, mc.n_obs_steps, mc.horizon)
     rows = np.concatenate([np.arange(*buf.episode_bounds(int(e))) for e in train_eps])
     fit = {k: (a[rows] if k != "point_cloud" else a[rows[:: max(1, len(rows) // 2000)]]) for k, a in buf.data.items()}
     return _Data(buf, buf.obs_spec(), train_eps, val_eps, train_sampler, val_sampler, Normalizer.fit(fit))
@@ -280,8 +293,11 @@ def _freeze_masks(model, alpha_warn: bool) -> None:
 
 def train(data: str | Path | list, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
           seed: int | None = None, device: str = "cpu", overrides: list[str] | None = None, name: str | None = None,
-          obs_keys: list[str] | None = None, progress: bool = True, keep_every: int = 0) -> dict[str, Any]:
-    """Train (or resume) a run; returns the summary written to ``losses.json``."""
+          obs_keys: list[str] | None = None, progress: bool = True, keep_every: int = 0,
+          val_data: str | Path | list | None = None) -> dict[str, Any]:
+    """Train (or resume) a run; returns the summary written to ``losses.json``. ``val_data``: demonstrations
+    to measure the held-out error on, so that every episode of ``data`` trains (default: hold out a
+    ``train.val_fraction`` of ``data``'s episodes)."""
     p = _preset(config, overrides, steps, batch_size, seed)
     tc, mc = p.train, p.model
     world, rank, device = _distributed(device)
@@ -290,14 +306,15 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    d = _load_data(data, obs_keys, p)
+    d = _load_data(data, obs_keys, p, val_data)
     model = KoopmanFlowNet(mc, d.obs_spec, d.buf.action_dim).to(device).train()
     ema = EMA(model, tc.ema_max_decay, tc.ema_power, fused=tc.shortcuts)
     model.set_training_shortcuts(tc.shortcuts)
     ema.model.set_teacher_shortcuts(tc.shortcuts)
     opt = make_optimizer(model, tc)
     run_cfg = {"config": config, "model": to_dict(mc), "train": to_dict(tc), "default_nfe": p.default_nfe,
-               "data": _data_str(data), "obs_spec": d.obs_spec, "world_size": world}
+               "data": _data_str(data), "val_data": _data_str(val_data) if val_data else None,
+               "obs_spec": d.obs_spec, "world_size": world}
     start, history, norm = _resume(out, model, ema, opt, run_cfg, {"run": run_cfg, "train": [], "val": []}, d.norm)
     for g in opt.param_groups:
         g.setdefault("initial_lr", tc.lr)
@@ -319,7 +336,8 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
             val[f"val_mse_nfe{p.default_nfe}"] = evaluate(ema.model, d.val_sampler, norm, p.default_nfe, device, tc.seed)
         history["val"].append(val)
         training = {"steps": step, "config": config, "data": _data_str(data), "seed": tc.seed, "world_size": world,
-                    "train_episodes": int(len(d.train_eps)), "val_episodes": int(len(d.val_eps)), **val}
+                    "train_episodes": int(len(d.train_eps)), "val_episodes": int(len(d.val_eps)),
+                    **({"val_data": _data_str(val_data)} if val_data else {}), **val}
         save_checkpoint(out / "ckpt", ema.model, norm, d.obs_spec, name, p.default_nfe, training)
         if keep_every and step % keep_every == 0:  # a snapshot kept for success-against-samples curves
             save_checkpoint(out / f"ckpt-{step:06d}", ema.model, norm, d.obs_spec, name, p.default_nfe, training)
@@ -381,6 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--keep-every", type=int, default=0, metavar="N",
                     help="also keep the EMA checkpoint of every N-th step as ckpt-<step>/ (N a multiple of "
                          "train.ckpt_every; default 0: only the latest, ckpt/)")
+    ap.add_argument("--val-data", nargs="+", metavar="DATA",
+                    help="demonstrations of the same env to measure the held-out error on; every episode of "
+                         "--data then trains (default: hold out train.val_fraction of --data's episodes)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -389,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         h = train(a.data, a.config, a.out, a.steps, a.batch_size, a.seed, a.device, a.set, a.name, a.obs_keys,
-                  progress=not a.no_progress, keep_every=a.keep_every)
+                  progress=not a.no_progress, keep_every=a.keep_every, val_data=a.val_data)
     except (ConfigError, CheckpointError, ValueError) as e:
         print(f"kf-train: error: {e}", file=sys.stderr)
         return 2

@@ -24,8 +24,10 @@ SET=${SET:-"model.alpha=0.8"}
 VARIANTS=${VARIANTS:-"full dec mlp_readout no_reg no_ct dmd_advance dmd_identity"}
 NFES=${NFES-"2 5 10"}  # NFE 1 is the full row itself
 NICE=${NICE:-nice -n 5}
-data=data/${TASK#metaworld-}.zarr
-[ -d "$data" ] || { echo "no demonstrations at $data: run scripts/ladder.sh for $TASK first (it collects them)"; exit 2; }
+data=data/${TASK#metaworld-}.zarr val=data/${TASK#metaworld-}-val.zarr  # as the ladder: every demo trains
+for d in "$data" "$val"; do
+  [ -d "$d" ] || { echo "no demonstrations at $d: run scripts/ladder.sh for $TASK first (it collects them)"; exit 2; }
+done
 mkdir -p runs/ablation results/ablation
 inst=(); case "$TASK" in dexart-*) inst=(--instances seen) ;; esac
 
@@ -57,7 +59,7 @@ for v in $VARIANTS; do
   # shellcheck disable=SC2206
   extra_args=($extra)
   if [ ! -f "$run/done" ]; then
-    stage "train $TASK $v" $NICE "$BIN/kf-train" --data "$data" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
+    stage "train $TASK $v" $NICE "$BIN/kf-train" --data "$data" --val-data "$val" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
       "${extra_args[@]}" --name "$TASK-$v" --out "$run" --no-progress
     touch "$run/done"
   fi

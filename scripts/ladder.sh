@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # The ladder: KoopmanFlow (NFE 1), cfm (NFE 1) and fm (NFE 10) trained on the same demonstrations with
 # the same budget (steps x batch) and evaluated with kf-eval, one cell per (task, method).
-#   1. kf-collect the demonstrations (data/<task>.zarr; skipped when present)
-#   2. kf-train each method (runs/ladder/<task>-<method>; resumable: a cut run continues)
+#   1. kf-collect the demonstrations (data/<task>.zarr, the paper's count, seeds from 1000) and held-out ones
+#      to measure the fit on (data/<task>-val.zarr, seeds from 5000; skipped when present)
+#   2. kf-train each method on every demonstration (runs/ladder/<task>-<method>; resumable: a cut run continues)
 #   3. kf-eval the run's last checkpoint, 50 episodes from seed 100000 (results/ladder/<task>-<method>.json)
 # Every stage prints how long it took here. Re-running skips finished stages, so it can be cut and resumed.
 # Two may run at once, one per core (SET="model.alpha=0.8 train.num_threads=1" in each: two 1-thread
 # runs gave 1.3x the throughput of one 2-thread run here); a cell another one holds is skipped.
 #   TASKS="metaworld-drawer-open dexart-laptop" METHODS="koopmanflow cfm fm" STEPS=3000 scripts/ladder.sh
-# SEED=S (> 0) trains the same cells with kf-train --seed S (which also picks the held-out demo):
+# SEED=S (> 0) trains the same cells with kf-train --seed S:
 # runs/seed<S>/<task>-<method>, results/seeds/<task>-<method>[-<instances>]-seed<S>.json; the ladder is seed 0.
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
@@ -32,11 +33,17 @@ demos_for() {  # the paper's demonstration counts: 10 for MetaWorld and Adroit, 
 }
 # shellcheck source=scripts/lib.sh
 source "$(dirname "$0")/lib.sh"  # stage
+val_demos_for() {  # held-out demonstrations: they measure the fit and train nothing
+  case "$1" in dexart-*) echo 10 ;; *) echo 5 ;; esac
+}
 
 for task in $TASKS; do
   data=data/${task#metaworld-}.zarr
   [ -d "$data" ] || stage "collect $task" $NICE "$BIN/kf-collect" --env "$task" --episodes "$(demos_for "$task")" \
     --out "$data" --seed 1000
+  val=data/${task#metaworld-}-val.zarr
+  [ -d "$val" ] || stage "collect $task (held out)" $NICE "$BIN/kf-collect" --env "$task" \
+    --episodes "$(val_demos_for "$task")" --out "$val" --seed 5000
   for method in $METHODS; do
     cfg=$CONFIG; [ "$method" = koopmanflow ] || cfg=$CONFIG:$method
     run=$runs/$task-$method
@@ -48,8 +55,8 @@ for task in $TASKS; do
     fi
     trap 'rmdir "$run.lock" 2>/dev/null || true' EXIT
     if [ ! -f "$run/done" ]; then
-      stage "train $task $method" $NICE "$BIN/kf-train" --data "$data" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
-        --seed "$SEED" --name "$task-$method$suffix" --out "$run" --no-progress $TRAIN_ARGS
+      stage "train $task $method" $NICE "$BIN/kf-train" --data "$data" --val-data "$val" --config "$cfg" --steps "$STEPS" \
+        "${sets[@]}" --seed "$SEED" --name "$task-$method$suffix" --out "$run" --no-progress $TRAIN_ARGS
       touch "$run/done"
     fi
     insts=seen; case "$task" in dexart-*) insts="seen unseen" ;; esac

@@ -13,7 +13,7 @@ import torch
 from koopmanflow.policy.checkpoint import load_checkpoint
 from koopmanflow.policy.dataset import SequenceSampler, load_replay_buffer, split_episodes
 from koopmanflow.policy.runtime import PolicyRuntime
-from koopmanflow.policy.synthetic import make_synthetic_zarr
+from koopmanflow.policy.synthetic import make_episodes, make_synthetic_zarr, write_zarr
 from koopmanflow.policy.train import main, train
 
 
@@ -134,3 +134,20 @@ def test_the_online_teacher_is_the_student_without_gradient(data, tmp_path):
     h = train(data, "tiny", tmp_path / "online", steps=4, progress=False,
               overrides=["train.batch_size=16", "train.teacher=online", "train.log_every=2"])
     assert h["run"]["train"]["teacher"] == "online" and "ct" in h["train"][-1]
+
+
+def test_val_data_trains_on_every_episode_and_validates_on_the_other(data, tmp_path):
+    """--val-data: every episode of --data trains, the held-out error comes from the other demonstrations,
+    and demonstrations of another env are refused with what differs."""
+    val = make_synthetic_zarr(tmp_path / "val.zarr", n_episodes=4, length=60, seed=7)
+    rc = main(["--data", str(data), "--val-data", str(val), "--config", "tiny", "--out", str(tmp_path / "run"),
+               "--steps", "4", "--set", "train.ckpt_every=4", "--no-progress"])
+    assert rc == 0
+    _, cfg = load_checkpoint(tmp_path / "run")
+    t = cfg["training"]
+    assert (t["train_episodes"], t["val_episodes"]) == (40, 4) and t["val_data"] == str(val)
+    assert np.isfinite(t["val_mse_nfe1"])
+    eps = make_episodes(2, 60, n_points=16, seed=1)  # a cloud of another size
+    other = write_zarr(tmp_path / "other.zarr", eps)
+    with pytest.raises(ValueError, match="same env"):
+        train(data, "tiny", tmp_path / "bad", steps=2, progress=False, val_data=other)
