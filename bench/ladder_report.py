@@ -11,7 +11,9 @@ numbers with the file behind each cell to ``--json`` and a bar plot of the ladde
 The MetaWorld cells trained with more seeds (``SEED=S scripts/ladder.sh``:
 ``results/seeds/metaworld-<task>-<method>-seed<S>.json``; the ladder's own cell is seed 0) make a
 table of their own, each cell its seeds' success % and their mean.
-A cell without its file is "not run". Nothing here trains or evaluates.
+A cell without its file is "not run"; a method with no cell run gets no row. Nothing here trains or
+evaluates. ``--results results/held-out-one`` makes the tables of the earlier ladder, which held one
+demonstration of each MetaWorld and Adroit task's ten (5 of dexart's 100) out of training.
 """
 
 from __future__ import annotations
@@ -133,6 +135,11 @@ def markdown_seeds(sd: dict) -> str:
     return "\n".join(lines)
 
 
+def _rows_run(lad: dict) -> dict:
+    """The ladder's rows with at least one cell run (a method not trained at all gets no row)."""
+    return {k: row for k, row in lad.items() if any(c is not None for c in row.values())}
+
+
 def _fmt(c: dict | None) -> str:
     return "not run" if c is None else f"{c['success_pct']:g}"
 
@@ -147,7 +154,7 @@ def _mean_metaworld(row: dict) -> str:
 def markdown(lad: dict, abl: dict) -> str:
     cols = [c for c, _ in COLUMNS]
     lines = ["| method | " + " | ".join(cols) + " | MetaWorld mean |", "| --- |" + " --- |" * (len(cols) + 1)]
-    for row_name, row in lad.items():
+    for row_name, row in _rows_run(lad).items():
         lines.append(f"| {row_name} | " + " | ".join(_fmt(row[c]) for c in cols) + f" | {_mean_metaworld(row)} |")
     paper = PAPER["KoopmanFlow"]
     lines.append("| paper: KoopmanFlow | " + " | ".join(f"{paper[c]:g}" if c in paper else "" for c in cols)
@@ -174,7 +181,7 @@ def markdown_compact(lad: dict) -> str:
     """The README's table: MetaWorld as the mean of its six tasks, seen / unseen in one cell."""
     lines = ["| method (NFE) | MetaWorld, 6 tasks (mean) | dexart-laptop seen / unseen | dexart-bucket seen / unseen | adroit-door |",
              "| --- | --- | --- | --- | --- |"]
-    for row_name, row in lad.items():
+    for row_name, row in _rows_run(lad).items():
         mw = _mean_metaworld(row)
         done = sum(row[t] is not None for t in METAWORLD)
         if mw == "-" and done:
@@ -196,6 +203,7 @@ def plot(lad: dict, png: Path) -> None:
     import matplotlib.pyplot as plt
 
     cols = [c for c, _ in COLUMNS]
+    lad = _rows_run(lad)
     fig, ax = plt.subplots(figsize=(13, 4.2))
     width = 0.8 / len(lad)
     for i, (row_name, row) in enumerate(lad.items()):

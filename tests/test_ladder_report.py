@@ -50,6 +50,8 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
     compact = ladder_report.markdown_compact(ladder_report.ladder(res))
     assert "| KoopmanFlow NFE 1 | 85.0 | not run | not run | not run |" in compact
     assert "| cfm NFE 1 | not run | 82 / not run |" in compact
+    assert "| fm NFE 10 |" not in md and "| fm NFE 10 |" not in compact  # nothing of fm run: no row
+    assert summary["ladder"]["fm NFE 10"]["drawer-open"] is None
     assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
