@@ -256,12 +256,12 @@ def _load_data(data, obs_keys, p: Preset, val_data=None) -> _Data:
                                f"{vbuf.action_dim}-d actions, --data {_data_str(data)} {buf.obs_spec()} and "
                                f"{buf.action_dim}-d actions: the validation demonstrations must come from the same env")
         train_eps, val_eps = np.arange(buf.n_episodes), np.arange(vbuf.n_episodes)
-        train_sampler = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
-        val_sampler = SequenceSampler(vbuf, val_eps, mc.n_obs_steps, mc.horizon)
     else:
+        vbuf = buf
         train_eps, val_eps = split_episodes(buf.n_episodes, tc.val_fraction, tc.seed)
-        train_sampler = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
-        val_sampler = SequenceSampler(buf, val_eps if len(val_eps) else train_eps, mc.n_obs_steps, mc.horizon)
+    train_sampler = SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon)
+    val_sampler = (SequenceSampler(vbuf, val_eps, mc.n_obs_steps, mc.horizon) if len(val_eps)
+                   else SequenceSampler(buf, train_eps, mc.n_obs_steps, mc.horizon))  # one episode: validate on it
     rows = np.concatenate([np.arange(*buf.episode_bounds(int(e))) for e in train_eps])
     fit = {k: (a[rows] if k != "point_cloud" else a[rows[:: max(1, len(rows) // 2000)]]) for k, a in buf.data.items()}
     return _Data(buf, buf.obs_spec(), train_eps, val_eps, train_sampler, val_sampler, Normalizer.fit(fit))
