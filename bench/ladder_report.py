@@ -8,9 +8,9 @@ default) and ``results/ablation/<task>-<variant>[-nfe<K>].json`` (scripts/ablati
 ``<task>-dec05-<variant>.json`` holds the ablations run around that earlier default); prints the tables as
 Markdown (success % over the episodes of each cell, the paper's figures beside them), writes their
 numbers with the file behind each cell to ``--json`` and a bar plot of the ladder to ``--png``.
-The MetaWorld cells trained with more seeds (``SEED=S scripts/ladder.sh``:
-``results/seeds/metaworld-<task>-<method>-seed<S>.json``; the ladder's own cell is seed 0) make a
-table of their own, each cell its seeds' success % and their mean.
+The MetaWorld and dexart-laptop cells trained with more seeds (``SEED=S scripts/ladder.sh``:
+``results/seeds/metaworld-<task>-<method>-seed<S>.json``, ``dexart-laptop-<method>-<instances>-seed<S>.json``;
+the ladder's own cell is seed 0) make a table of their own, each cell its seeds' success % and their mean.
 A cell without its file is "not run"; a method with no cell run gets no row. Nothing here trains or
 evaluates. ``--results results/held-out-one`` makes the tables of the earlier ladder, which held one
 demonstration of each MetaWorld and Adroit task's ten (5 of dexart's 100) out of training.
@@ -90,43 +90,50 @@ def ablations(results: Path) -> dict:
 
 
 SEED_METHODS = (("koopmanflow", "KoopmanFlow", 1), ("cfm", "cfm", 1), ("fm", "fm", 10))
+# the columns of the seed table: (label, file stem under results/ladder/; results/seeds/ adds -seed<S>)
+SEED_COLUMNS = [*((t, f"metaworld-{t}-{{m}}") for t in METAWORLD),
+                ("dexart-laptop seen", "dexart-laptop-{m}-seen"), ("dexart-laptop unseen", "dexart-laptop-{m}-unseen")]
 
 
 def seeds(results: Path) -> dict:
-    """{method label: {task: {"seeds": {seed: success %}, "files": [...], "mean": mean %}}} over the
-    MetaWorld cells: seed 0 is the ladder's cell, seeds S >= 1 their results/seeds files; a method
-    with no second seed anywhere is left out. ``"MetaWorld mean"``: the mean of the six tasks' means
-    when every task has the same number of seeds, else None."""
+    """{method label: {column: {"seeds": {seed: success %}, "files": [...], "mean": mean %}}} over the
+    MetaWorld and dexart-laptop cells: seed 0 is the ladder's cell, seeds S >= 1 their results/seeds
+    files; a method with no second seed anywhere is left out. ``"MetaWorld mean"``: the mean of the
+    six tasks' means when every task has the same number of seeds, else None."""
     out = {}
     for key, label, nfe in SEED_METHODS:
         row = {}
-        for t in METAWORLD:
+        for col, stem in SEED_COLUMNS:
+            stem = stem.format(m=key)
             cells = {}
-            c0 = _cell(results / "ladder" / f"metaworld-{t}-{key}.json")
+            c0 = _cell(results / "ladder" / f"{stem}.json")
             if c0 is not None:
                 cells[0] = c0
-            for f in sorted((results / "seeds").glob(f"metaworld-{t}-{key}-seed*.json")):
+            for f in sorted((results / "seeds").glob(f"{stem}-seed*.json")):
                 seed = f.stem.rsplit("-seed", 1)[1]
                 if seed.isdigit():
                     cells[int(seed)] = _cell(f)
             if cells:
                 pct = {k: cells[k]["success_pct"] for k in sorted(cells)}
-                row[t] = {"seeds": pct, "files": [cells[k]["file"] for k in sorted(cells)],
-                          "mean": round(sum(pct.values()) / len(pct), 1)}
+                row[col] = {"seeds": pct, "files": [cells[k]["file"] for k in sorted(cells)],
+                            "mean": round(sum(pct.values()) / len(pct), 1)}
         if not any(len(c["seeds"]) > 1 for c in row.values()):
             continue
         counts = {len(row[t]["seeds"]) for t in METAWORLD if t in row}
-        full = len(row) == len(METAWORLD) and len(counts) == 1
+        full = all(t in row for t in METAWORLD) and len(counts) == 1
         row["MetaWorld mean"] = round(sum(row[t]["mean"] for t in METAWORLD) / len(METAWORLD), 1) if full else None
         out[f"{label} NFE {nfe}"] = row
     return out
 
 
 def markdown_seeds(sd: dict) -> str:
-    lines = ["| method | " + " | ".join(METAWORLD) + " | MetaWorld mean |", "| --- |" + " --- |" * (len(METAWORLD) + 1)]
+    """The seed table; a dexart-laptop column only where some method has that cell at two seeds or more."""
+    cols = [c for c, _ in SEED_COLUMNS
+            if c in METAWORLD or any(len(row.get(c, {}).get("seeds", {})) > 1 for row in sd.values())]
+    lines = ["| method | " + " | ".join(cols) + " | MetaWorld mean |", "| --- |" + " --- |" * (len(cols) + 1)]
     for name, row in sd.items():
         cells = []
-        for t in METAWORLD:
+        for t in cols:
             c = row.get(t)
             cells.append("not run" if c is None else
                          " / ".join(f"{v:g}" for v in c["seeds"].values()) + (f" ({c['mean']:g})" if len(c["seeds"]) > 1 else ""))
@@ -238,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown_compact(lad))
     if sd:
         print()
-        print("MetaWorld over training seeds (success % per seed, seed 0 first; the mean in brackets):")
+        print("MetaWorld and dexart-laptop over training seeds (success % per seed, seed 0 first; the mean in brackets):")
         print()
         print(markdown_seeds(sd))
     if a.json:

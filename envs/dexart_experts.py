@@ -198,6 +198,12 @@ def _lerp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
     return (1 - s) * np.asarray(a) + s * np.asarray(b)
 
 
+# How far the fingertips go in under the lid's front edge [m]. The laptop's go 3.5-4.5 cm, deep enough
+# that a policy 1-2 cm short still lifts the lid: at 2-3 cm a policy's shallower insertion let the edge
+# slip off the fingertips as the lid rose (bench/diag_lid_stages.py, docs/training.md).
+LID_INSERT = {"laptop": (0.035, 0.045), "toilet": (0.02, 0.03)}
+
+
 class LidExpert(_Scripted):
     """Laptop and toilet: slide straight fingertips under the lid's front edge, sweep them along the
     lid's arc about its hinge up to a seeded final angle, then draw the hand back."""
@@ -208,7 +214,7 @@ class LidExpert(_Scripted):
         self.p0 = self.palm_origin()
         self.params = env.params[env.instance_index]
         self.dx = r.uniform(-0.04, 0.04)  # where along the front edge the fingers go in
-        self.insert = r.uniform(0.02, 0.03)
+        self.insert = r.uniform(*LID_INSERT[env.task])
         self.theta_end = r.uniform(1.3, 1.5)
         self.clear = r.uniform(0.009, 0.012)  # fingertip height above the base top
         scale = r.uniform(0.85, 1.15)

@@ -75,6 +75,25 @@ def test_the_seed_table_gathers_each_cells_seeds(tmp_path):
     assert md.splitlines()[-1].endswith("| - |")
 
 
+def test_the_seed_table_has_a_laptop_column_only_where_a_laptop_cell_has_two_seeds(tmp_path):
+    res = tmp_path / "results"
+    _result(res / "ladder" / "dexart-laptop-koopmanflow-seen.json", 47)
+    _result(res / "ladder" / "dexart-laptop-koopmanflow-unseen.json", 41)
+    _result(res / "seeds" / "dexart-laptop-koopmanflow-seen-seed1.json", 43)
+    sd = ladder_report.seeds(res)
+    kf = sd["KoopmanFlow NFE 1"]
+    assert kf["dexart-laptop seen"]["seeds"] == {0: 94.0, 1: 86.0} and kf["dexart-laptop seen"]["mean"] == 90.0
+    assert kf["dexart-laptop unseen"]["seeds"] == {0: 82.0} and kf["MetaWorld mean"] is None
+    md = ladder_report.markdown_seeds(sd)
+    assert "dexart-laptop seen | MetaWorld mean |" in md.splitlines()[0]  # unseen: one seed, no column
+    assert md.splitlines()[-1].endswith("| 94 / 86 (90) | - |")
+    _result(res / "seeds" / "metaworld-lever-pull-koopmanflow-seed1.json", 40)
+    (res / "seeds" / "dexart-laptop-koopmanflow-seen-seed1.json").unlink()
+    for f in (res / "ladder").glob("dexart-laptop-*"):
+        f.unlink()
+    assert "dexart-laptop" not in ladder_report.markdown_seeds(ladder_report.seeds(res))
+
+
 def test_the_ladder_scripts_parse():
     for s in ("scripts/ladder.sh", "scripts/ablations.sh"):
         assert subprocess.run(["bash", "-n", str(ROOT / s)]).returncode == 0, s

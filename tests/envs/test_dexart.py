@@ -1,5 +1,7 @@
 """dexart-* envs on real MuJoCo: gymnasium's checker, determinism, spaces, point clouds, experts."""
 import os
+import sys
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -154,3 +156,32 @@ def test_translation_spec_moves_the_hand_with_the_scene_and_kf_collect_stores_it
     out = collect("dexart-bucket", 1, tmp_path / "b.zarr", seed=1000, progress=False)
     assert out["episodes"] == 1
     assert dict(zarr.open_group(str(tmp_path / "b.zarr"), mode="r").attrs)["translation"] == spec
+
+
+def test_lid_stage_diagnostic_on_the_expert_and_on_a_hand_that_never_moves():
+    """bench/diag_lid_stages.py: the laptop expert's episode is a success whose fingertip came in under
+    the front edge; an episode whose hand holds its start pose never touches the lid."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    import diag_lid_stages as diag
+
+    env = DexArtEnv("laptop")
+    ep = diag.run_episode(env, 300000, expert_factory=make_dexart_expert)
+    assert ep["stage"] == "success" and ep["max_rise_rad"] > 1.0
+    along, past, below, step = ep["tip_at_edge_m"]
+    assert 0 < past < 0.01 and below < 0 and step > 0  # came in under the edge, from in front of it
+
+    class Still:
+        def __init__(self, env, seed):
+            self.env = env
+
+        def reset(self):
+            self.hold = self.env.data.ctrl.copy()
+
+        def act(self, obs):
+            return self.env.action_for_ctrl(self.hold)
+
+    ep = diag.run_episode(env, 300000, expert_factory=Still)
+    env.close()
+    assert ep["stage"] == "no_touch" and ep["first_lid_touch_step"] is None
+    assert diag.classify(np.array([0.0, 0.3, 0.2]), np.array([0, 1, 1]), np.array([False, False, False])) == "no_finish"
+    assert diag.classify(np.array([0.0, 1.1]), np.array([1, 1]), np.array([True, False])) == "dropped"
