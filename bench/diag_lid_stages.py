@@ -1,10 +1,10 @@
 """Where does a dexart-laptop episode fail? (a diagnostic script, not a test)
 
 The scripted expert (``LidExpert``) lowers straight fingertips in front of the lid's front edge to
-9-12 mm above the base top, slides them 2-3 cm in under the edge, then sweeps them up along the
-lid's arc. For each seed this runs one episode of each checkpoint (in process, the checkpoint's
-NFE, the same executor as kf-client) and of the expert, and sorts it into the first stage it did
-not reach:
+9-12 mm above the base top, slides them in under the edge (``LID_INSERT``: 3.5-4.5 cm for the
+laptop since 2026-12-18, 2-3 cm before), then sweeps them up along the lid's arc. For each seed
+this runs one episode of each checkpoint (in process, the checkpoint's NFE unless ``--nfe``, the
+same executor as kf-client) and of the expert, and sorts it into the first stage it did not reach:
 
 - ``no_touch``: no finger part ever touched the lid;
 - ``no_open``: touched it, but the lid never rose 0.1 rad above its start angle;
@@ -12,18 +12,22 @@ not reach:
 - ``dropped``: success held at some step, not at the last one;
 - ``success``: success at the last step (the env's criterion).
 
-It also records where the middle fingertip was, in the object's frame, when it first came in
-under the front edge's line (``tip_at_edge_m``: along the edge from the expert's centre line, how
-far in past the edge, and how far below the lid's edge there), how much of each episode the tip
-spent below the lid edge's height while in front of it, the closest the tip came to the edge, and
-how far in past the edge it got before the lid rose 0.1 rad (``deepest_before_raise_m``; the
-expert's 3.5-4.5 cm insertion, 2-3 cm before 2026-12-18).
+Where the middle fingertip was, in the object's frame (x along the edge from the lid's centre, y
+towards the hinge, z up from the base top), measured against the lid's front edge as it is at each
+step (``lid_d (1 - cos q)`` in and ``lid_d sin q`` up from the closed lid's edge line):
 
-Seeds default to 300000.., apart from kf-collect's (1000.., 5000..) and kf-eval's (100000..):
-diagnostics never look at evaluation episodes.
+- ``tip_at_edge_m``: at the first step it came in past the edge from in front of it, below the
+  edge: (x, how far past the edge, how far below it, the step);
+- ``deepest_before_raise_m``: how far past the edge it got before the lid first rose 0.1 rad;
+- ``steps_in_front_below_edge``: steps within 3 cm in front of the edge, between the base top and
+  the edge's height; ``closest_to_edge_m``: the closest it came to the edge (y, z).
+
+``--expert-insert LO HI`` adds the expert with another insertion range (e.g. the earlier 0.02
+0.03) as a reference. Seeds default to 300000.., apart from kf-collect's (1000.., 5000..) and
+kf-eval's (100000..): diagnostics never look at evaluation episodes.
 
     python bench/diag_lid_stages.py --ckpt runs/ladder/dexart-laptop-koopmanflow --episodes 30 \
-        --out results/diag_laptop_stages.json
+        --expert-insert 0.02 0.03 --out results/diag_laptop_stages.json
 """
 
 from __future__ import annotations
@@ -68,15 +72,15 @@ class LidFrame:
         self.raw = raw
 
     def tip(self) -> np.ndarray:
-        """The middle fingertip in the object's frame: (along the edge, y towards the hinge from the
-        front edge, z above the base top) [m]."""
+        """The middle fingertip in the object's frame: (along the edge from the lid's centre, y towards
+        the hinge from the closed lid's front edge line, z above the base top) [m]."""
         v = self.rot.T @ (self.raw.data.site("S_mftip").xpos - self.pivot)
         return np.array([v[0], v[1] + self.lid_d, v[2]])
 
-    def edge_height(self) -> float:
-        """The lid's front edge above the base top now [m]."""
+    def edge(self) -> np.ndarray:
+        """The lid's front edge now, in the same (y, z) [m]."""
         q = float(self.raw.data.qpos[self.raw._inst.object_qadr])
-        return self.lid_d * np.sin(q)
+        return np.array([self.lid_d * (1.0 - np.cos(q)), self.lid_d * np.sin(q)])
 
 
 def run_episode(env, seed: int, policy_env=None, expert_factory=None) -> dict:
@@ -91,7 +95,7 @@ def run_episode(env, seed: int, policy_env=None, expert_factory=None) -> dict:
     raw = env.unwrapped
     geo = LidFrame(raw)
     q0 = raw.start_q
-    rise, touch, succ, tips, edge_h = [], [], [], [], []
+    rise, touch, succ, tips, edges = [], [], [], [], []
     done = False
     while not done:
         obs, _, term, trunc, info = step(obs)
@@ -100,18 +104,20 @@ def run_episode(env, seed: int, policy_env=None, expert_factory=None) -> dict:
         touch.append(raw._contacts()[1])
         succ.append(bool(info["success"]))
         tips.append(geo.tip())
-        edge_h.append(geo.edge_height())
-    rise, touch, succ, tips, edge_h = map(np.asarray, (rise, touch, succ, tips, edge_h))
-    inside = np.flatnonzero(tips[:, 1] > 0)  # past the front edge's line
+        edges.append(geo.edge())
+    rise, touch, succ, tips, edges = map(np.asarray, (rise, touch, succ, tips, edges))
+    past = tips[:, 1] - edges[:, 0]  # > 0: in past the front edge
+    below = tips[:, 2] - edges[:, 1]  # < 0: below it
+    cross = np.flatnonzero((past[1:] > 0) & (past[:-1] <= 0) & (below[1:] < 0)) + 1
     at_edge = None
-    if inside.size:
-        k = int(inside[0])
-        at_edge = [round(float(tips[k, 0]), 4), round(float(tips[k, 1]), 4), round(float(tips[k, 2] - edge_h[k]), 4),
-                   k]
-    before = rise < OPENED  # the steps before the lid is raised: how far in the fingertips got first
-    depth = float(tips[before, 1].max()) if before.any() else None
-    under = (tips[:, 1] > -0.03) & (tips[:, 1] < 0.0) & (tips[:, 2] < edge_h) & (tips[:, 2] > 0)
-    dist = np.linalg.norm(tips[:, 1:] - np.stack([np.zeros_like(edge_h), edge_h], 1), axis=1)
+    if cross.size:
+        k = int(cross[0])
+        at_edge = [round(float(tips[k, 0]), 4), round(float(past[k]), 4), round(float(below[k]), 4), k]
+    raised = np.flatnonzero(rise >= OPENED)
+    first_raise = int(raised[0]) if raised.size else len(rise)
+    depth = float(past[:first_raise].max()) if first_raise > 0 else None
+    under = (past > -0.03) & (past < 0.0) & (below < 0) & (tips[:, 2] > 0)
+    dist = np.linalg.norm(tips[:, 1:] - edges, axis=1)
     first_touch = int(np.argmax(touch > 0)) if (touch > 0).any() else None
     return {"seed": seed, "instance": int(raw.instance_index), "offset": np.round(raw.object_offset, 4).tolist(),
             "stage": classify(rise, touch > 0, succ),
@@ -156,37 +162,55 @@ def main() -> int:
     ap.add_argument("--n-action-steps", type=int, default=None,
                     help="steps executed per chunk before the next query (default: the checkpoint's)")
     ap.add_argument("--no-expert", action="store_true", help="skip the scripted expert's reference episodes")
+    ap.add_argument("--expert-insert", nargs=2, type=float, metavar=("LO", "HI"), default=None,
+                    help="also run the expert with fingertips LO..HI m under the edge (e.g. the earlier 0.02 0.03)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
-    if 100000 <= a.seed < 100000 + 10000:
-        ap.error("seeds 100000.. are kf-eval's evaluation episodes; diagnostics use others (default 300000)")
+    if a.seed < 110000 and a.seed + a.episodes > 100000:
+        ap.error("seeds 100000..109999 are kf-eval's evaluation episodes; diagnostics use others (default 300000)")
+    if a.n_action_steps is not None and a.n_action_steps < 1:
+        ap.error("--n-action-steps must be at least 1")
     from koopmanflow.client.gym_wrapper import PolicyEnv
     from koopmanflow.client.inprocess import InProcessSource
+    from koopmanflow.envs.dexart_experts import LID_INSERT
     from koopmanflow.envs.experts import make_expert
     from koopmanflow.envs.registry import make_env
     from koopmanflow.server.local_policy import LocalPolicy
 
     seeds = list(range(a.seed, a.seed + a.episodes))
-    res = {"env": a.env, "instances": a.instances, "nfe": a.nfe, "n_action_steps": a.n_action_steps, "seeds": [seeds[0], seeds[-1]], "runs": {}}
-    runs = ([] if a.no_expert else [("expert", None)]) + [(ck, ck) for ck in a.ckpt]
-    for name, ck in runs:
+    task = a.env.removeprefix("dexart-")
+    res = {"env": a.env, "instances": a.instances, "seeds": [seeds[0], seeds[-1]], "runs": {}}
+    runs = [] if a.no_expert else [("expert", None, None)]
+    if a.expert_insert:
+        lo, hi = a.expert_insert
+        runs.append((f"expert, insert {lo:g}-{hi:g} m", None, (lo, hi)))
+    runs += [(ck, ck, None) for ck in a.ckpt]
+    for name, ck, insert in runs:
         t = time.time()
         env = make_env(a.env, instances=a.instances)
+        meta = {}
         try:
             if ck is None:
-                eps = [run_episode(env, s, expert_factory=lambda e, s: make_expert(a.env, e, s)) for s in seeds]
+                today = LID_INSERT[task]
+                LID_INSERT[task] = insert or today
+                try:
+                    eps = [run_episode(env, s, expert_factory=lambda e, s: make_expert(a.env, e, s)) for s in seeds]
+                finally:
+                    LID_INSERT[task] = today
+                meta["insert_m"] = list(insert or today)
             else:
                 pol = LocalPolicy.load(ck, threads=1)
                 pol.warmup()
                 penv = PolicyEnv(env, InProcessSource(pol), nfe=a.nfe)
                 if a.n_action_steps:
-                    if not 1 <= a.n_action_steps <= penv.executor.horizon:
+                    if a.n_action_steps > penv.executor.horizon:
                         ap.error(f"--n-action-steps must be in 1..{penv.executor.horizon}")
                     penv.executor.n_action_steps = a.n_action_steps
+                meta = {"nfe": a.nfe or pol.metadata.default_nfe, "n_action_steps": penv.executor.n_action_steps}
                 eps = [run_episode(env, s, policy_env=penv) for s in seeds]
         finally:
             env.close()
-        r = summarize(eps)
+        r = {**meta, **summarize(eps)}
         r["seconds"] = round(time.time() - t, 1)
         print(name, json.dumps(r), flush=True)
         r["per_episode"] = eps

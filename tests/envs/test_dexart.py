@@ -1,6 +1,5 @@
 """dexart-* envs on real MuJoCo: gymnasium's checker, determinism, spaces, point clouds, experts."""
 import os
-import sys
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -158,10 +157,10 @@ def test_translation_spec_moves_the_hand_with_the_scene_and_kf_collect_stores_it
     assert dict(zarr.open_group(str(tmp_path / "b.zarr"), mode="r").attrs)["translation"] == spec
 
 
-def test_lid_stage_diagnostic_on_the_expert_and_on_a_hand_that_never_moves():
+def test_lid_stage_diagnostic_on_the_expert_and_on_a_hand_that_never_moves(monkeypatch):
     """bench/diag_lid_stages.py: the laptop expert's episode is a success whose fingertip came in under
     the front edge; an episode whose hand holds its start pose never touches the lid."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2] / "bench"))
     import diag_lid_stages as diag
 
     env = DexArtEnv("laptop")
@@ -169,6 +168,7 @@ def test_lid_stage_diagnostic_on_the_expert_and_on_a_hand_that_never_moves():
     assert ep["stage"] == "success" and ep["max_rise_rad"] > 1.0
     along, past, below, step = ep["tip_at_edge_m"]
     assert 0 < past < 0.01 and below < 0 and step > 0  # came in under the edge, from in front of it
+    assert 0.03 < ep["deepest_before_raise_m"] < 0.06  # LID_INSERT: 3.5-4.5 cm, before the lid rose
 
     class Still:
         def __init__(self, env, seed):
