@@ -37,7 +37,6 @@ import json
 import sys
 import time
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 
@@ -166,8 +165,11 @@ def main() -> int:
                     help="also run the expert with fingertips LO..HI m under the edge (e.g. the earlier 0.02 0.03)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
-    if a.seed < 110000 and a.seed + a.episodes > 100000:
-        ap.error("seeds 100000..109999 are kf-eval's evaluation episodes; diagnostics use others (default 300000)")
+    from koopmanflow.server.evaluate import DEFAULT_SEED, write_json
+
+    if a.seed < DEFAULT_SEED + 10000 and a.seed + a.episodes > DEFAULT_SEED:
+        ap.error(f"seeds {DEFAULT_SEED}..{DEFAULT_SEED + 9999} are kf-eval's evaluation episodes; "
+                 "diagnostics use others (default 300000)")
     if a.n_action_steps is not None and a.n_action_steps < 1:
         ap.error("--n-action-steps must be at least 1")
     from koopmanflow.client.gym_wrapper import PolicyEnv
@@ -216,10 +218,7 @@ def main() -> int:
         r["per_episode"] = eps
         res["runs"][name] = r
     res["command"] = "python " + " ".join(sys.argv)
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(a.out).with_suffix(".tmp")
-    tmp.write_text(json.dumps(res, indent=1) + "\n")
-    tmp.replace(a.out)
+    write_json(a.out, res)
     print(f"wrote {a.out}")
     return 0
 
