@@ -130,8 +130,15 @@ def _to_torch(batch: dict[str, np.ndarray], norm: Normalizer, device) -> tuple[d
     return obs, norm.normalize("action", torch.from_numpy(batch["action"]).to(device))
 
 
+VAL_SEED = 0
+"""Seed of the validation MSE's windows and noise: fixed, not the training seed, so that runs at
+different training seeds are measured on the same 256 windows with the same noise (seed 0 keeps the
+figures of the runs made before this was fixed at seed 0)."""
+
+
 @torch.no_grad()
-def evaluate(model: KoopmanFlowNet, sampler: SequenceSampler, norm: Normalizer, nfe: int, device, seed: int, n: int = 256) -> float:
+def evaluate(model: KoopmanFlowNet, sampler: SequenceSampler, norm: Normalizer, nfe: int, device,
+             seed: int = VAL_SEED, n: int = 256) -> float:
     """MSE of sampled chunks against the demonstrations (normalised action space), fixed draws."""
     rng = np.random.default_rng(seed)
     batch = sampler.get(rng.integers(0, len(sampler), min(n, len(sampler))))
@@ -331,9 +338,9 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         """Validate, then write ckpt/ (the EMA weights), a kept snapshot, train_state/ and losses.json."""
         if not is_main:
             return
-        val = {"step": step, "val_mse_nfe1": evaluate(ema.model, d.val_sampler, norm, 1, device, tc.seed)}
+        val = {"step": step, "val_mse_nfe1": evaluate(ema.model, d.val_sampler, norm, 1, device)}
         if p.default_nfe != 1:
-            val[f"val_mse_nfe{p.default_nfe}"] = evaluate(ema.model, d.val_sampler, norm, p.default_nfe, device, tc.seed)
+            val[f"val_mse_nfe{p.default_nfe}"] = evaluate(ema.model, d.val_sampler, norm, p.default_nfe, device)
         history["val"].append(val)
         training = {"steps": step, "config": config, "data": _data_str(data), "seed": tc.seed, "world_size": world,
                     "train_episodes": int(len(d.train_eps)), "val_episodes": int(len(d.val_eps)),
