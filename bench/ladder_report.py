@@ -23,7 +23,7 @@ import json
 import sys
 from pathlib import Path
 
-METHODS = (("koopmanflow", "KoopmanFlow", 1), ("koopmanflow-dec05", "KoopmanFlow + L_decoupled (lambda_dec 0.5)", 1),
+METHODS = (("koopmanflow", "KoopmanFlow (w/o L_decoupled)", 1), ("koopmanflow-dec05", "KoopmanFlow + L_decoupled (lambda_dec 0.5)", 1),
            ("cfm", "cfm", 1), ("fm", "fm", 10))
 METAWORLD = ("drawer-open", "door-open", "button-press-topdown", "plate-slide", "window-open", "lever-pull")
 # columns: (label, file stem under results/ladder/)
@@ -33,11 +33,13 @@ COLUMNS = [*((t, f"metaworld-{t}") for t in METAWORLD),
            ("adroit-door", "adroit-door")]
 # the paper's KoopmanFlow figures, another simulator and protocol (its multi-task MetaWorld table,
 # DexArt laptop, Adroit door); None where it gives none
+# (dexart at NFE 1, its NFE table; adroit-door from its main table, which gives no NFE; ManiFlow's
+# laptop figure at NFE 1 from its latency table, the bucket's at NFE 10, the only one it gives)
 PAPER = {"KoopmanFlow": {"drawer-open": 100, "door-open": 100, "button-press-topdown": 100, "plate-slide": 100,
-                         "window-open": 100, "lever-pull": 85, "dexart-laptop seen": 98.3, "dexart-bucket seen": 58.0,
+                         "window-open": 100, "lever-pull": 85, "dexart-laptop seen": 93.3, "dexart-bucket seen": 58.0,
                          "adroit-door": 86.3},
-         "other": {"dexart-laptop seen": ("ManiFlow", 93.0), "dexart-bucket seen": ("ManiFlow", 35.3),
-                   "adroit-door": ("DP3", 76.7)}}
+         "other": {"dexart-laptop seen": ("ManiFlow, NFE 1", 90.7), "dexart-bucket seen": ("ManiFlow, NFE 10", 35.3),
+                   "adroit-door": ("3D ManiFlow", 80.3)}}
 DEC_ROW = "with L_decoupled (lambda_dec 0.5, the paper)"
 ABLATIONS = (("full", "KoopmanFlow (default)"), ("dec", DEC_ROW),
              ("mlp_readout", "HKFFN -> MLP readout"), ("no_reg", "without L_reg"), ("no_ct", "without L_CT"),
@@ -53,9 +55,23 @@ def _cell(path: Path) -> dict | None:
         return None
     d = json.loads(path.read_text())
     n = len(d["episodes"]) if isinstance(d.get("episodes"), list) else int(d.get("episodes", 0))
-    tr = (d.get("checkpoint") or {}).get("training") or {}
+    ck = d.get("checkpoint") or {}
+    tr = ck.get("training") or {}
     return {"file": str(path), "successes": int(d["successes"]), "episodes": n, "success_pct": round(100 * d["success_rate"], 1),
-            "nfe": d.get("nfe"), "steps": tr.get("steps"), "val_mse_nfe1": tr.get("val_mse_nfe1")}
+            "nfe": d.get("nfe"), "steps": tr.get("steps"), "val_mse_nfe1": tr.get("val_mse_nfe1"),
+            "seed": tr.get("seed"), "mask": mask_text(ck)}
+
+
+def mask_text(ck: dict) -> str | None:
+    """The terminal HKFFN's frozen mask as a cell shows it ('kept 0,1 / var 2'; 'var EMPTY' for an idle
+    variant branch); None where the file does not record it (kf-eval before the masks were recorded,
+    or a model without an HKFFN)."""
+    masks = ck.get("frequency_masks") or {}
+    m = masks.get("readout") or next(iter(masks.values()), None)
+    if not m:
+        return None
+    var = ",".join(map(str, m["bins_variant"])) or "EMPTY"
+    return f"kept {','.join(map(str, m['bins_kept']))} / var {var}"
 
 
 def _stem(col_stem: str, method: str) -> str:
@@ -89,7 +105,7 @@ def ablations(results: Path) -> dict:
     return out
 
 
-SEED_METHODS = (("koopmanflow", "KoopmanFlow", 1), ("cfm", "cfm", 1), ("fm", "fm", 10))
+SEED_METHODS = (("koopmanflow", "KoopmanFlow (w/o L_decoupled)", 1), ("cfm", "cfm", 1), ("fm", "fm", 10))
 # the columns of the seed table: (label, file stem under results/ladder/; results/seeds/ adds -seed<S>)
 SEED_COLUMNS = [*((t, f"metaworld-{t}-{{m}}") for t in METAWORLD),
                 ("dexart-laptop seen", "dexart-laptop-{m}-seen"), ("dexart-laptop unseen", "dexart-laptop-{m}-unseen")]
@@ -139,6 +155,58 @@ def markdown_seeds(sd: dict) -> str:
                          " / ".join(f"{v:g}" for v in c["seeds"].values()) + (f" ({c['mean']:g})" if len(c["seeds"]) > 1 else ""))
         mean = row["MetaWorld mean"]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {'-' if mean is None else f'{mean:.1f}'} |")
+    return "\n".join(lines)
+
+
+CLAIM_METHODS = (("koopmanflow", "KoopmanFlow (w/o L_decoupled) NFE 1"), ("cfm", "cfm NFE 1"))
+CLAIM_BESIDE = (("mlp_readout", "HKFFN -> MLP readout"), ("dmd_identity", "KoopmanFlow with K_loc = I"))
+
+
+def bucket_claim(results: Path) -> dict | None:
+    """The pre-registered dexart-bucket test (docs/benchmarks.md, scripts/bucket_claim.sh) from
+    ``results/bucket-claim/<method>-seed<S>-{seen,unseen}.json``: each method's cells, its pooled
+    success over them, and the verdict of the rule written down before the runs: the pooled gap
+    (KoopmanFlow - cfm, points) >= +10 supports the paper's +22.7, <= 0 contradicts it, between is
+    inconclusive. The verdict is given only when both methods have the same cells, all six."""
+    d = results / "bucket-claim"
+    if not d.is_dir():
+        return None
+    out: dict = {"methods": {}, "beside": {}}
+    for key, label in (*CLAIM_METHODS, *CLAIM_BESIDE):
+        cells = {}
+        for f in sorted(d.glob(f"{key}-seed*-*.json")):
+            seed, _, inst = f.stem.removeprefix(f"{key}-seed").partition("-")
+            if seed.isdigit() and inst in ("seen", "unseen"):
+                cells[f"seed{seed} {inst}"] = _cell(f)
+        if not cells:
+            continue
+        k = sum(c["successes"] for c in cells.values())
+        n = sum(c["episodes"] for c in cells.values())
+        row = {"cells": cells, "successes": k, "episodes": n, "pooled_pct": round(100 * k / n, 1)}
+        out["methods" if key in dict(CLAIM_METHODS) else "beside"][label] = row
+    kf, cf = (out["methods"].get(label) for _, label in CLAIM_METHODS)
+    out["verdict"] = None
+    if kf and cf and set(kf["cells"]) == set(cf["cells"]) and len(kf["cells"]) == 6:
+        p1, p2 = kf["successes"] / kf["episodes"], cf["successes"] / cf["episodes"]
+        gap = round(100 * (p1 - p2), 9)  # 0.6 - 0.5 is 0.0999..: the rule's edges are whole points
+        se = 100 * (p1 * (1 - p1) / kf["episodes"] + p2 * (1 - p2) / cf["episodes"]) ** 0.5
+        verdict = "supports the paper" if gap >= 10 else "contradicts the paper" if gap <= 0 else "inconclusive"
+        out["verdict"] = {"gap_points": round(gap, 1), "se_points": round(se, 1), "verdict": verdict,
+                          "rule": ">= +10 supports the paper's +22.7; <= 0 contradicts it; between: inconclusive"}
+    return out
+
+
+def markdown_claim(bc: dict) -> str:
+    cols = [f"seed{s} {i}" for s in (0, 1, 2) for i in ("seen", "unseen")]
+    lines = ["| method | " + " | ".join(cols) + " | pooled | frozen mask (seed 0) |", "| --- |" + " --- |" * (len(cols) + 2)]
+    for label, row in {**bc["methods"], **bc["beside"]}.items():
+        c0 = row["cells"].get("seed0 seen") or next(iter(row["cells"].values()))
+        lines.append(f"| {label} | " + " | ".join(_fmt(row["cells"].get(c)) if c in row["cells"] else "" for c in cols)
+                     + f" | {row['successes']}/{row['episodes']} = {row['pooled_pct']:g} | {c0['mask'] or '-'} |")
+    v = bc.get("verdict")
+    lines += ["", "Verdict: " + ("not yet (both methods need all six cells)" if v is None else
+                                 f"gap {v['gap_points']:+.1f} points (SE {v['se_points']:.1f}): **{v['verdict']}** "
+                                 f"(rule: {v['rule']})")]
     return "\n".join(lines)
 
 
@@ -248,8 +316,15 @@ def main(argv: list[str] | None = None) -> int:
         print("MetaWorld and dexart-laptop over training seeds (success % per seed, seed 0 first; the mean in brackets):")
         print()
         print(markdown_seeds(sd))
+    bc = bucket_claim(results)
+    if bc:
+        print()
+        print("The pre-registered dexart-bucket test (success %; pooled over the cells):")
+        print()
+        print(markdown_claim(bc))
     if a.json:
-        Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "paper": PAPER}, indent=1) + "\n")
+        Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "bucket_claim": bc,
+                                            "paper": PAPER}, indent=1) + "\n")
     if a.png:
         plot(lad, Path(a.png))
     return 0

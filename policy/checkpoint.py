@@ -105,6 +105,7 @@ def save_checkpoint(path: str | Path, model: KoopmanFlowNet, normalizer: Normali
             "default_nfe": default_nfe,
             "normalizer": normalizer.to_dict(),
             "frequency_mask": model.frequency_mask(),
+            "frequency_masks": model.frequency_masks(),
             "num_params": model.num_params(),
             "code_revision": code_revision(),
             "training": training or {},
@@ -122,6 +123,19 @@ def resolve(path: str | Path) -> Path:
     if not (path / CONFIG).exists() and (path / "ckpt" / CONFIG).exists():
         return path / "ckpt"
     return path
+
+
+def masks_of(cfg: dict[str, Any]) -> dict[str, dict]:
+    """The frozen masks of a checkpoint's config.json, per HKFFN layer (hkffn.describe_mask); a
+    checkpoint written before they were recorded per layer gives its terminal mask as ``readout``.
+    Empty for a model without an HKFFN."""
+    from .hkffn import describe_mask
+
+    if cfg.get("frequency_masks"):
+        return cfg["frequency_masks"]
+    if cfg.get("frequency_mask"):
+        return {"readout": describe_mask(cfg["frequency_mask"])}
+    return {}
 
 
 def read_config(path: str | Path) -> dict[str, Any]:

@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 Method = Literal["koopmanflow", "fm", "cfm", "mlp_readout"]
 METHODS: tuple[str, ...] = ("koopmanflow", "fm", "cfm", "mlp_readout")
+DMD_STEPS: tuple[str, ...] = ("onestep", "advance", "identity", "forecast")
 
 
 class ConfigError(KoopmanflowError, ValueError):
@@ -70,7 +71,18 @@ class ModelConfig:
     """gram: K_loc = Y (X^T X + lambda I)^-1 X^T | svd: thin SVD with filter factors s/(s^2+lambda)."""
     dmd_step: str = "onestep"
     """onestep: h_var[tau] from K_loc Z_{tau-1} (DMD one-step reconstruction) | advance: K_loc Z_tau |
-    identity: no DMD, K_loc = I (the ablation; see dmd.localized_dmd)."""
+    identity: no DMD, K_loc = I (the ablation) | forecast (ours): the trailing window's K_loc applied to
+    its own last state, a real one-step prediction (see dmd.localized_dmd)."""
+    dmd_rank: int = 0
+    """ours (the paper's "Truncated SVD"): r > 0 cuts K_loc's pseudo-inverse to the top r singular
+    directions of each window, so that it is a rank-r filter even inside the window; it must be
+    below m = tau_w - 1 to cut anything. 0: no cut (the paper's damped least squares)."""
+    dmd_max_radius: float = 1.0
+    """ours: spectral radius K_loc is clamped to under ``forecast`` or a rank cut (<= 0: no clamp)."""
+    min_variant_bins: int = 0
+    """ours: the top k frequency bins always go to the variant branch, whatever alpha keeps (0: the
+    paper's alpha rule alone). At T = 4 the bins are DC, k = 1 and Nyquist; 1 gives X_var the Nyquist
+    bin at least, 2 bins 1 and 2 (docs/model.md#the-frequency-mask-at-t--4)."""
     tau_w: int = 0
     """DMD window length; 0 means the paper's max(4, T // 4)."""
     koopman_recon: bool = False
@@ -83,8 +95,14 @@ class ModelConfig:
             raise ConfigError(f"hkffn_blocks must be 'last' or 'all', got {self.hkffn_blocks!r}")
         if self.dmd_solver not in ("gram", "svd"):
             raise ConfigError(f"dmd_solver must be 'gram' or 'svd', got {self.dmd_solver!r}")
-        if self.dmd_step not in ("onestep", "advance", "identity"):
-            raise ConfigError(f"dmd_step must be 'onestep', 'advance' or 'identity', got {self.dmd_step!r}")
+        if self.dmd_step not in DMD_STEPS:
+            raise ConfigError(f"dmd_step must be one of {', '.join(DMD_STEPS)}, got {self.dmd_step!r}")
+        if self.dmd_rank < 0 or (self.dmd_rank and self.dmd_rank >= self.window - 1):
+            raise ConfigError(f"dmd_rank must be 0 (no cut) or 1..{self.window - 2} (below m = tau_w - 1 = "
+                              f"{self.window - 1} pairs in a window), got {self.dmd_rank}")
+        if not 0 <= self.min_variant_bins <= self.horizon // 2:
+            raise ConfigError(f"min_variant_bins must be in [0, {self.horizon // 2}] (horizon {self.horizon} has "
+                              f"{self.horizon // 2 + 1} frequency bins and DC stays kept), got {self.min_variant_bins}")
         if not 0.0 < self.alpha <= 1.0:
             raise ConfigError(f"alpha must be in (0, 1], got {self.alpha}")
         if self.horizon < 2:

@@ -10,6 +10,13 @@ invert, nor even form, a d x d matrix in the model. ``apply_k_loc`` returns K_lo
 vectors z; ``k_loc`` forms K_loc itself (tests, analysis). The SVD variant uses X = U S V^T and
 K_loc = Y V diag(s / (s^2 + lambda)) U^T (filter factors), which is the same operator.
 
+Two options of ours make K_loc do something a window does not already hold (the paper is silent on
+the readout): ``step="forecast"`` applies the operator of the trailing window to the window's own
+last state, a real one-step prediction, and ``rank`` r < m cuts the pseudo-inverse to the top r
+singular directions of X (the paper's "Truncated SVD", Sec. 3.2), so that even inside the window
+K_loc is a rank-r filter rather than the window's exact replay. Both clamp the spectral radius of
+K_loc to ``max_radius`` and fall back to the identity where a result is not finite.
+
 All functions take batched tensors: X, Y (..., d, m). The small m x m systems are solved in float64
 (ours): with lambda = 1e-3 a float32 Gram matrix of large latents loses most digits. ``localized_dmd``
 applies the solved operator in the latents' own dtype.
@@ -79,6 +86,79 @@ def _pinv_rows(X: torch.Tensor, lam: float, solver: str = "gram", unrolled: bool
     raise ValueError(f"solver must be 'gram' or 'svd', got {solver!r}")
 
 
+class _SymEig(torch.autograd.Function):
+    """torch.linalg.eigh of a batch of symmetric matrices with a backward pass that stays finite
+    when eigenvalues coincide (ours): the eigenvector term's 1 / (l_j - l_i) is broadened to
+    (l_j - l_i) / ((l_j - l_i)^2 + eps), eps = (1e-9 max|l|)^2 (plus a floor). Away from ties it is
+    the exact gradient; at a tie inside the kept (or the dropped) set, which the rank cut's projector
+    does not depend on, it gives 0 instead of inf * 0. Backward: G_bar = V (diag(l_bar) + F o (V^T V_bar)) V^T,
+    symmetrised."""
+
+    @staticmethod
+    def forward(ctx, G):
+        L, V = torch.linalg.eigh(G)
+        ctx.save_for_backward(L, V)
+        return L, V
+
+    @staticmethod
+    def backward(ctx, gL, gV):
+        L, V = ctx.saved_tensors
+        Vt = V.transpose(-1, -2)
+        inner = torch.zeros_like(V) if gL is None else torch.diag_embed(gL)
+        if gV is not None:
+            diff = L.unsqueeze(-2) - L.unsqueeze(-1)  # [i, j] = l_j - l_i
+            eps = (1e-9 * L.abs().amax(-1, keepdim=True).unsqueeze(-1)) ** 2 + 1e-200
+            F = diff / (diff * diff + eps)  # 0 on the diagonal (diff = 0 there)
+            inner = inner + F * (Vt @ gV)
+        gG = V @ inner @ Vt
+        return 0.5 * (gG + gG.transpose(-1, -2))
+
+
+def rank_cut_rows(X: torch.Tensor, lam: float, rank: int) -> torch.Tensor:
+    """A_r = V_r diag(1 / (s_r^2 + lam)) V_r^T X^T (..., m, d) in float64: the damped pseudo-inverse
+    of X cut to its top ``rank`` singular directions (the paper's truncated SVD; X = U S V^T, so
+    A_r = V_r diag(s_r / (s_r^2 + lam)) U_r^T). V and s^2 come from the m x m Gram matrix X^T X
+    (``_SymEig``): nothing d x d, and a finite gradient at repeated singular values. rank >= m: the
+    uncut form, equal to ``_pinv_rows``."""
+    Xd = X.double()
+    Xt = Xd.transpose(-1, -2)
+    m = Xd.shape[-1]
+    L, V = _SymEig.apply(Xt @ Xd)  # ascending eigenvalues s^2
+    r = min(rank, m)
+    Vr, s2 = V[..., m - r:], L[..., m - r:].clamp_min(0.0)
+    return (Vr / (s2 + lam).unsqueeze(-2)) @ (Vr.transpose(-1, -2) @ Xt)
+
+
+@torch.compiler.disable  # complex eigenvalues: eager, outside any compiled graph
+@torch.no_grad()
+def radius_scale(A: torch.Tensor, Y: torch.Tensor, max_radius: float) -> torch.Tensor:
+    """min(1, max_radius / rho(K_loc)) per window (..., 1), K_loc = Y A. The nonzero eigenvalues of
+    the d x d K_loc = Y A are those of the m x m A Y, so rho costs an m x m eigenvalue problem. The
+    scale is taken without gradient (as spectral normalisation holds its power-iteration vectors
+    fixed): the clamped operator is rho-bounded, its gradient that of K_loc times the scale. Where rho
+    is not finite the scale is 0 and the caller's identity fallback takes the window."""
+    rho = torch.linalg.eigvals(A.double() @ Y.double()).abs().amax(-1, keepdim=True)
+    scale = torch.where(rho > max_radius, max_radius / rho.clamp_min(1e-300), torch.ones_like(rho))
+    return torch.where(torch.isfinite(rho), scale, torch.zeros_like(rho))
+
+
+def apply_windows(X: torch.Tensor, Y: torch.Tensor, z: torch.Tensor, lam: float, rank: int = 0,
+                  max_radius: float = 1.0, unrolled: bool = False) -> torch.Tensor:
+    """K_loc z for each window (X, Y (..., d, m)) and one vector per window z (..., d), in float64,
+    with the spectral radius of K_loc clamped to ``max_radius`` (<= 0: no clamp) and the identity
+    (K_loc z = z) where the result is not finite. ``rank`` > 0 cuts the pseudo-inverse (``rank_cut_rows``)."""
+    Xd, Yd, zd = X.double(), Y.double(), z.double()
+    if rank > 0:
+        A = rank_cut_rows(Xd, lam, rank)
+    else:
+        A = _pinv_rows(Xd, lam, "gram", unrolled)
+    out = (Yd @ (A @ zd.unsqueeze(-1))).squeeze(-1)
+    if max_radius > 0:
+        out = out * radius_scale(A, Yd, max_radius)
+    ok = torch.isfinite(out).all(-1, keepdim=True)
+    return torch.where(ok, out, zd)
+
+
 def apply_k_loc(X: torch.Tensor, Y: torch.Tensor, Z: torch.Tensor, lam: float = 1e-3,
                 solver: str = "gram") -> torch.Tensor:
     """K_loc Z without forming K_loc: Y ((X^T X + lam I)^-1 X^T Z). X, Y (..., d, m); Z (..., d, k)."""
@@ -117,8 +197,41 @@ def _onestep_index(T: int, w: int, device) -> tuple[torch.Tensor, torch.Tensor]:
     return _INDEX[key]
 
 
+STEPS: tuple[str, ...] = ("onestep", "advance", "identity", "forecast")
+
+
+def _forecast(Z: torch.Tensor, tau_w: int, lam: float, rank: int, max_radius: float, unrolled: bool) -> torch.Tensor:
+    """``step="forecast"``: out[:, tau] = K_loc([tau - tau_w, tau - 1]) z_{tau-1}, the operator of the
+    trailing window applied to its own last state (see ``localized_dmd``)."""
+    T = Z.shape[1]
+    Zd = Z.double()
+    outs = [Zd[:, :min(T, 2)]]  # steps 0 and 1: no pair of states behind them, K_loc = I
+    for tau in range(2, min(tau_w, T)):  # a window not yet full: the states 0..tau-1 (m = tau - 1)
+        W = Zd[:, :tau].transpose(1, 2)  # (B, d, tau): columns are states
+        outs.append(apply_windows(W[..., :-1], W[..., 1:], W[..., -1], lam, rank, max_radius, unrolled).unsqueeze(1))
+    if T > tau_w:  # full windows: the one ending at tau - 1 for tau = tau_w .. T-1
+        win = Zd[:, :-1].unfold(1, tau_w, 1)  # (B, T - tau_w, d, tau_w)
+        outs.append(apply_windows(win[..., :-1], win[..., 1:], win[..., -1], lam, rank, max_radius, unrolled))
+    return torch.cat(outs, dim=1).to(Z.dtype)
+
+
+def _cut_in_window(Z: torch.Tensor, w: int, lam: float, rank: int, max_radius: float, step: str) -> torch.Tensor:
+    """``onestep`` / ``advance`` with the rank-r pseudo-inverse: each step's centred window, as
+    ``localized_dmd`` tiles them, applied through ``apply_windows``."""
+    T = Z.shape[1]
+    win = Z.double().unfold(1, w, 1)  # (B, n_win, d, w)
+    starts = window_starts(T, w).to(Z.device)
+    X, Y = win[:, starts, :, :-1], win[:, starts, :, 1:]  # (B, T, d, m): step tau's window
+    src = Z if step == "advance" else torch.cat([Z[:, :1], Z[:, :-1]], dim=1)
+    out = apply_windows(X, Y, src, lam, rank, max_radius)
+    if step == "onestep":
+        out = torch.cat([Z[:, :1].double(), out[:, 1:]], dim=1)
+    return out.to(Z.dtype)
+
+
 def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = "gram",
-                  step: str = "onestep", unrolled: bool = False) -> torch.Tensor:
+                  step: str = "onestep", unrolled: bool = False, rank: int = 0,
+                  max_radius: float = 1.0) -> torch.Tensor:
     """Pass every step's latent through its local Koopman operator K_loc(W(tau)) (Eq. 4).
 
     Z: (B, T, d) latents Z_tau = E_var(x_var^(tau)). Two readouts (ours; the paper writes
@@ -134,6 +247,19 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
       onestep for that reason; on the dexart demos at T = 4 both trained to the same loss
       (results/diag_hkffn_learning.json).
     - ``identity``: no DMD (K_loc = I), the ablation that measures what the local operator adds.
+    - ``forecast`` (ours): out[:, tau] = K_loc([tau - tau_w, tau - 1]) z_{tau-1}, the operator
+      fitted on the trailing window applied to that window's last state, which is a column of Y but
+      not of X: a real one-step prediction, not a replay. With T = 16 and tau_w = 4 the 12 steps
+      tau >= 4 have a full window behind them; a step 2 <= tau < tau_w uses the states 0..tau-1
+      (m = tau - 1), and steps 0 and 1 pass z_tau through (no pair of states behind them). At T = 4
+      steps 2 and 3 are predictions from 1 and 2 pairs. (Koopa's other form, K^k from one window,
+      is not offered.)
+    ``onestep`` and ``advance`` apply K_loc only to a column it was fitted on, so at m = tau_w - 1
+    << d they reproduce the window up to lambda (identity / one-step shift to ~1e-5 on random
+    latents). ``rank`` = r (0 < r < m, ours: the paper's truncated SVD) cuts A to the top r singular
+    directions of X (``rank_cut_rows``), so that K_loc is a rank-r filter even there. ``forecast``
+    and a rank cut clamp the spectral radius of K_loc to ``max_radius`` (``radius_scale``) and fall
+    back to K_loc = I where a result is not finite; the uncut onestep / advance are left as they were.
     How windows tile T (ours):
     - the windows are all tau_w-long runs of consecutive steps (stride 1, T - tau_w + 1 of them);
     - step tau uses the window centred on it, clamped at the ends: start = clip(tau - tau_w // 2, 0, T - tau_w),
@@ -149,12 +275,18 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
     so out[:, tau] = z_tau - lambda (G^-1 Y^T)[j, :]: one solve against Y^T and a subtraction (exact
     algebra; a third of the ops, which is what costs at batch 1). ``unrolled``: see ``spd_solve``.
     """
-    if step not in ("onestep", "advance", "identity"):
-        raise ValueError(f"step must be 'onestep', 'advance' or 'identity', got {step!r}")
+    if step not in STEPS:
+        raise ValueError(f"step must be one of {', '.join(repr(s) for s in STEPS)}, got {step!r}")
+    if rank < 0:
+        raise ValueError(f"rank must be >= 0 (0: no cut), got {rank}")
     if step == "identity":  # the no-DMD ablation: K_loc = I, h_var = D_var(E_var(X_var))
         return Z
+    if step == "forecast":
+        return _forecast(Z, min(tau_w, Z.shape[1]), lam, rank, max_radius, unrolled)
     Bsz, T, d = Z.shape
     w = min(tau_w, T)
+    if 0 < rank < w - 1:  # a cut that removes something: the rank-r filter
+        return _cut_in_window(Z, w, lam, rank, max_radius, step)
     if step == "onestep" and solver == "gram":
         Zd = Z.double()
         if T <= tau_w:  # one window of all T steps: X = Z_0..T-2, Y = Z_1..T-1 as rows, step tau is row tau - 1

@@ -29,12 +29,15 @@ def parseval_weights(T: int) -> torch.Tensor:
     return w
 
 
-def energy_mask(amplitude: torch.Tensor, alpha: float, T: int) -> torch.Tensor:
+def energy_mask(amplitude: torch.Tensor, alpha: float, T: int, min_variant: int = 0) -> torch.Tensor:
     """Minimal set of top-amplitude frequencies whose cumulative energy reaches alpha (Sec. 3.1).
 
     amplitude: (T//2+1,) averaged amplitude spectrum. Energy of bin k (ours, Parseval):
     w_k * amplitude_k^2 with ``parseval_weights``. Bins are taken in order of decreasing amplitude
     (ties: lower frequency first) until the kept share of the total energy is >= alpha.
+    ``min_variant`` = k > 0 (ours, ``model.min_variant_bins``): the k highest-frequency bins then go
+    to the variant branch whatever alpha kept; should that leave no bin kept, the highest-amplitude
+    bin below them is kept.
     Returns a bool mask (T//2+1,).
     """
     w = parseval_weights(T).to(amplitude)
@@ -53,7 +56,31 @@ def energy_mask(amplitude: torch.Tensor, alpha: float, T: int) -> torch.Tensor:
         acc += float(e[k])
         if acc >= alpha * total * (1 - 1e-9):
             break
+    if min_variant > 0:
+        if not 0 < min_variant < n:
+            raise ValueError(f"min_variant must be in [0, {n - 1}] for {n} bins, got {min_variant}")
+        mask[n - min_variant:] = False
+        if not bool(mask.any()):
+            mask[next(k for k in order if k < n - min_variant)] = True
     return mask
+
+
+def describe_mask(mask) -> dict:
+    """A frozen mask in words: the bins kept in X_inv, the bins of X_var, and whether X_var is empty
+    (every bin kept: the variant branch idles, v_var is constant) or the Nyquist bin alone (at even T:
+    (-1)^tau u, the same energy at every step, so it cannot place an event inside the chunk)."""
+    m = [bool(b) for b in (mask.tolist() if hasattr(mask, "tolist") else mask)]
+    var = [k for k, b in enumerate(m) if not b]
+    n = len(m)
+    return {"mask": m, "bins_kept": [k for k, b in enumerate(m) if b], "bins_variant": var,
+            "variant_empty": not var, "variant_nyquist_only": var == [n - 1] and n > 1}
+
+
+def mask_line(desc: dict) -> str:
+    """One line for logs: 'kept [0, 1], variant [2] (the Nyquist bin alone)'."""
+    note = (" (EMPTY: the variant branch idles)" if desc["variant_empty"] else
+            " (the Nyquist bin alone)" if desc["variant_nyquist_only"] else "")
+    return f"kept {desc['bins_kept']}, variant {desc['bins_variant']}{note}"
 
 
 class FourierFilter(nn.Module):
@@ -72,13 +99,13 @@ class FourierFilter(nn.Module):
     so X_inv + X_var == h_in exactly.
     """
 
-    def __init__(self, T: int, alpha: float = 0.85, momentum: float = 0.99):
+    def __init__(self, T: int, alpha: float = 0.85, momentum: float = 0.99, min_variant: int = 0):
         super().__init__()
-        self.T, self.alpha, self.momentum = T, alpha, momentum
+        self.T, self.alpha, self.momentum, self.min_variant = T, alpha, momentum, min_variant
         n = T // 2 + 1
         self.register_buffer("amplitude", torch.ones(n))
         self.register_buffer("count", torch.zeros((), dtype=torch.long))
-        self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T))
+        self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T, min_variant))
         self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
         self._frozen = False  # the buffer's value as a Python bool: no tensor read per call (torch.compile)
         self.cache_projector = False  # training (set_training_shortcuts): P built once the mask is frozen
@@ -102,7 +129,7 @@ class FourierFilter(nn.Module):
         m = min(self.momentum, c / (c + 1))
         self.amplitude.mul_(m).add_((1 - m) * amp)
         self.count.add_(1)
-        self.mask.copy_(energy_mask(self.amplitude, self.alpha, self.T).to(self.mask.device))
+        self.mask.copy_(energy_mask(self.amplitude, self.alpha, self.T, self.min_variant).to(self.mask.device))
 
     def projector(self, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
         """P (T x T) with X_inv = P h along tau: P = IRFFT(mask * RFFT(I)). The filter is linear, so one
@@ -187,16 +214,22 @@ class InvariantBranch(nn.Module):
 class VariantBranch(nn.Module):
     """h_var = D_var(E_var(X_var) K_loc): localized DMD over sliding windows of tau_w steps (Sec. 3.2, Eq. 4)."""
 
-    def __init__(self, D: int, d: int, tau_w: int, lam: float, solver: str, step: str = "onestep"):
+    def __init__(self, D: int, d: int, tau_w: int, lam: float, solver: str, step: str = "onestep",
+                 rank: int = 0, max_radius: float = 1.0):
         super().__init__()
         self.E_var = Lift(D, D, d)
         self.D_var = Lift(d, D, D)
         self.tau_w, self.lam, self.solver, self.step = tau_w, lam, solver, step
+        self.rank, self.max_radius = rank, max_radius
         self.unrolled_solve = False  # training (set_training_shortcuts): dmd.spd_solve written out
+
+    def dmd(self, Z: torch.Tensor, unrolled: bool = False) -> torch.Tensor:
+        """Z through the local operators (dmd.localized_dmd) with this branch's settings."""
+        return localized_dmd(Z, self.tau_w, self.lam, self.solver, self.step, unrolled, self.rank, self.max_radius)
 
     def forward(self, x_var: torch.Tensor) -> torch.Tensor:
         Z = self.E_var(x_var)  # (B, T, d): Z_tau = E_var(x_var^(tau))
-        return self.D_var(localized_dmd(Z, self.tau_w, self.lam, self.solver, self.step, self.unrolled_solve))
+        return self.D_var(self.dmd(Z, self.unrolled_solve))
 
 
 class HybridKoopmanFFN(nn.Module):
@@ -204,11 +237,12 @@ class HybridKoopmanFFN(nn.Module):
 
     def __init__(self, D: int, out_dim: int, T: int, alpha: float, momentum: float, koopman_dim: int,
                  dynamic_dim: int, tau_w: int, lam: float, solver: str, zero_init: bool = True,
-                 dmd_step: str = "onestep"):
+                 dmd_step: str = "onestep", dmd_rank: int = 0, dmd_max_radius: float = 1.0,
+                 min_variant_bins: int = 0):
         super().__init__()
-        self.filter = FourierFilter(T, alpha, momentum)
+        self.filter = FourierFilter(T, alpha, momentum, min_variant_bins)
         self.inv = InvariantBranch(D, koopman_dim)
-        self.var = VariantBranch(D, dynamic_dim, tau_w, lam, solver, dmd_step)
+        self.var = VariantBranch(D, dynamic_dim, tau_w, lam, solver, dmd_step, dmd_rank, dmd_max_radius)
         self.Proj_inv = nn.Linear(D, out_dim)
         self.Proj_var = nn.Linear(D, out_dim)
         if zero_init:  # as DiT's final layer: a fresh model predicts v = 0
@@ -252,5 +286,6 @@ def count_params(m: nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
 
 
-__all__ = ["FourierFilter", "HybridKoopmanFFN", "InvariantBranch", "VariantBranch", "energy_mask",
+__all__ = ["FourierFilter", "HybridKoopmanFFN", "InvariantBranch", "VariantBranch", "describe_mask", "energy_mask",
+           "mask_line",
            "parseval_weights", "count_params"]

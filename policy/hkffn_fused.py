@@ -26,7 +26,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .dmd import localized_dmd
 
 
 def _lift_parts(lift) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -96,11 +95,10 @@ class FoldedHKFFN:
             P = hk.filter.projector()
             self.P = P.detach().clone()  # X_inv = P h along tau (Eq. 1)
             self.PS = torch.cat([P, torch.eye(P.shape[0], dtype=P.dtype, device=P.device) - P]).detach()  # [P; I - P]
-        self.tau_w, self.lam, self.solver, self.step = hk.var.tau_w, hk.var.lam, hk.var.solver, hk.var.step
+        self.dmd = hk.var.dmd  # the branch's own settings (step, rank, radius clamp), the plain solves
 
     def __call__(self, h_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        inv, var, st = self.inv, self.var, self.stacked
-        dmd = lambda Z: localized_dmd(Z, self.tau_w, self.lam, self.solver, self.step)  # noqa: E731
+        inv, var, st, dmd = self.inv, self.var, self.stacked, self.dmd
         if st is None:  # branches of different widths: one after the other
             x_inv = self.P.to(h_in.dtype) @ h_in
             return inv.decode(inv.encode(x_inv)), var.decode(dmd(var.encode(h_in - x_inv)))

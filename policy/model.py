@@ -16,7 +16,7 @@ import torch.nn as nn
 from .config import ModelConfig
 from .dit import DiTBlock, FinalNorm, GaussianFourier, sinusoidal_embedding
 from .encoders import ObsEncoder
-from .hkffn import HybridKoopmanFFN
+from .hkffn import HybridKoopmanFFN, describe_mask
 
 
 @dataclass
@@ -42,7 +42,7 @@ class KoopmanFlowNet(nn.Module):
         def hk(out_dim: int, zero_init: bool) -> HybridKoopmanFFN:
             return HybridKoopmanFFN(D, out_dim, T, cfg.alpha, cfg.spectrum_momentum, cfg.koopman_dim,
                                     cfg.dynamic_dim, cfg.window, cfg.dmd_lambda, cfg.dmd_solver, zero_init,
-                                    cfg.dmd_step)
+                                    cfg.dmd_step, cfg.dmd_rank, cfg.dmd_max_radius, cfg.min_variant_bins)
 
         in_block_hk = cfg.has_hkffn and cfg.hkffn_blocks == "all"
         self.blocks = nn.ModuleList(
@@ -94,6 +94,12 @@ class KoopmanFlowNet(nn.Module):
         if not self.cfg.has_hkffn:
             return None
         return [bool(b) for b in self.readout.filter.mask.tolist()]
+
+    def frequency_masks(self) -> dict[str, dict]:
+        """Every HKFFN's mask in words (hkffn.describe_mask), by module name: ``readout`` for the
+        terminal one, ``blocks.<i>.ffn`` where ``hkffn_blocks=all``. Empty without an HKFFN."""
+        return {name: describe_mask(mod.filter.mask) for name, mod in self.named_modules()
+                if isinstance(mod, HybridKoopmanFFN)}
 
     def freeze_frequency_masks(self) -> list:
         """Freeze every HKFFN filter's frequency mask (the end of its warm-up); returns the filters."""

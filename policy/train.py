@@ -29,9 +29,10 @@ import torch.nn as nn
 from torch.profiler import record_function
 
 from .checkpoint import CheckpointError, load_train_state, read_train_meta, save_checkpoint, save_train_state
-from .config import ConfigError, Preset, get_preset, override, to_dict
+from .config import ConfigError, Preset, get_preset, model_config_from_dict, override, to_dict
 from .dataset import DatasetError, SequenceSampler, load_replay_buffers, shift_batch, split_episodes
 from .ema import EMA
+from .hkffn import mask_line
 from .losses import fused_loss
 from .model import KoopmanFlowNet
 from .normalizer import Normalizer
@@ -278,7 +279,11 @@ def _resume(out: Path, model, ema: EMA, opt, run_cfg: dict, history: dict, norm:
     """(first step, history, normaliser) of the run in ``out``: (0, as given) when it holds none."""
     if not (out / "train_state").exists():
         return 0, history, norm
-    saved = read_train_meta(out).get("run", {})
+    saved = dict(read_train_meta(out).get("run", {}))
+    try:  # a run saved before a model field existed has that field's default
+        saved["model"] = to_dict(model_config_from_dict(saved.get("model") or {}))
+    except ConfigError:
+        pass  # a field this code does not know: the comparison below refuses it
     if {k: saved.get(k) for k in ("model", "obs_spec")} != {k: run_cfg[k] for k in ("model", "obs_spec")}:
         raise CheckpointError(f"{out} holds a run with another model config or observation spec; "
                               "use a new --out or delete it to start over")
@@ -290,12 +295,18 @@ def _resume(out: Path, model, ema: EMA, opt, run_cfg: dict, history: dict, norm:
 
 
 def _freeze_masks(model, alpha_warn: bool) -> None:
-    """End of the frequency mask's warm-up: freeze every HKFFN filter (warn when a mask keeps every bin)."""
-    for m in model.freeze_frequency_masks():
-        if alpha_warn and bool(m.mask.all()):
-            print(f"kf-train: warning: the frequency mask keeps every bin ({m.mask.numel()} of "
-                  f"{m.mask.numel()}) at alpha={m.alpha}: X_var = 0, so the variant branch is idle "
-                  "(v_var is constant); lower model.alpha or use a longer horizon", file=sys.stderr)
+    """End of the frequency mask's warm-up: freeze every HKFFN filter, print each frozen mask, and
+    warn when one keeps every bin (an empty variant branch)."""
+    model.freeze_frequency_masks()
+    if not alpha_warn:
+        return
+    for name, desc in model.frequency_masks().items():
+        print(f"kf-train: frequency mask frozen, {name}: {mask_line(desc)}", file=sys.stderr)
+        if desc["variant_empty"]:
+            n = len(desc["mask"])
+            print(f"kf-train: warning: the frequency mask of {name} keeps every bin ({n} of {n}) at "
+                  f"alpha={model.cfg.alpha}: X_var = 0, so the variant branch is idle (v_var is constant); "
+                  "lower model.alpha, set model.min_variant_bins or use a longer horizon", file=sys.stderr)
 
 
 def train(data: str | Path | list, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
@@ -366,6 +377,7 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         if step == mask_warmup or (step > mask_warmup and step == start):
             _freeze_masks(model, alpha_warn=rank == 0)
             ema.model.freeze_frequency_masks()  # the teacher's masks: copies of the student's, frozen with them
+            history["frequency_masks"] = {"step": step, **model.frequency_masks()}
         total, parts, grad_norm = train_step(loss_mod, model, ema, opt, d.train_sampler, norm, tc, step, rank, device)
         sched.step()
         for k, v in {"loss": float(total.detach()), **parts}.items():

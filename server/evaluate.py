@@ -60,8 +60,22 @@ def _training_summary(ckpt: Path) -> dict[str, Any]:
         cfg = json.loads((ckpt / "config.json").read_text())
     except (OSError, ValueError):
         return {}
-    return {"name": cfg.get("name"), "training": cfg.get("training", {}),
-            "method": (cfg.get("model") or {}).get("method")}
+    from koopmanflow.policy.checkpoint import masks_of
+
+    model = cfg.get("model") or {}
+    return {"name": cfg.get("name"), "training": cfg.get("training", {}), "method": model.get("method"),
+            "horizon": cfg.get("horizon"), "n_action_steps": cfg.get("n_action_steps"),
+            "readout": _readout(model), "frequency_masks": masks_of(cfg),
+            "code_revision": cfg.get("code_revision")}
+
+
+def _readout(model: dict[str, Any]) -> dict[str, Any] | None:
+    """The HKFFN's variant-branch settings a cell is told apart by (None without an HKFFN)."""
+    if model.get("method", "koopmanflow") != "koopmanflow":
+        return None
+    return {"dmd_step": model.get("dmd_step", "onestep"), "dmd_rank": model.get("dmd_rank", 0),
+            "dmd_max_radius": model.get("dmd_max_radius", 1.0), "min_variant_bins": model.get("min_variant_bins", 0),
+            "alpha": model.get("alpha"), "tau_w": model.get("tau_w", 0)}
 
 
 def _start_server(ckpt: Path, nfe: int | None, threads: int, timeout: float = 120.0):

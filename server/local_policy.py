@@ -22,6 +22,8 @@ class LocalPolicy:
     """Serve a `PolicyRuntime`. ``nfe`` overrides the checkpoint's default NFE (kf-serve --nfe)."""
 
     def __init__(self, runtime, nfe: int | None = None, name: str | None = None):
+        from koopmanflow.policy.checkpoint import masks_of
+
         self.runtime = rt = runtime
         cfg = getattr(rt, "config", {}) or {}
         low = getattr(rt, "action_low", None) or cfg.get("action_low")
@@ -36,6 +38,7 @@ class LocalPolicy:
             action_low=None if low is None else tuple(float(x) for x in low),
             action_high=None if high is None else tuple(float(x) for x in high),
             extra={"device": str(getattr(rt, "device", "cpu")), "freq_mask": list(getattr(rt, "freq_mask", []) or []),
+                   "freq_masks": masks_of(cfg),
                    "model": {k: v for k, v in model_cfg.items() if isinstance(v, (int, float, str, bool))},
                    "checkpoint": checkpoint_id(cfg)},
         )

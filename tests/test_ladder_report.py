@@ -33,7 +33,7 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
     png, js = tmp_path / "ladder.png", tmp_path / "summary.json"
     assert ladder_report.main(["--results", str(res), "--png", str(png), "--json", str(js)]) == 0
     summary = json.loads(js.read_text())
-    kf = summary["ladder"]["KoopmanFlow NFE 1"]
+    kf = summary["ladder"]["KoopmanFlow (w/o L_decoupled) NFE 1"]
     assert kf["drawer-open"]["success_pct"] == 80.0 and kf["lever-pull"]["success_pct"] == 90.0
     assert kf["dexart-laptop seen"] is None  # no file: not run
     assert summary["ladder"]["cfm NFE 1"]["dexart-laptop seen"]["successes"] == 41
@@ -45,10 +45,10 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
     assert earlier["lambda_dec = 0"]["successes"] == 36 and earlier["without L_reg"] is None
     assert summary["ladder"]["KoopmanFlow + L_decoupled (lambda_dec 0.5) NFE 1"]["dexart-laptop seen"]["successes"] == 20
     md = ladder_report.markdown(ladder_report.ladder(res), ladder_report.ablations(res))
-    assert "| KoopmanFlow NFE 1 | 80 | 82 | 84 | 86 | 88 | 90 | not run |" in md
+    assert "| KoopmanFlow (w/o L_decoupled) NFE 1 | 80 | 82 | 84 | 86 | 88 | 90 | not run |" in md
     assert "| 85.0 |" in md  # the MetaWorld mean of the six cells
     compact = ladder_report.markdown_compact(ladder_report.ladder(res))
-    assert "| KoopmanFlow NFE 1 | 85.0 | not run | not run | not run |" in compact
+    assert "| KoopmanFlow (w/o L_decoupled) NFE 1 | 85.0 | not run | not run | not run |" in compact
     assert "| cfm NFE 1 | not run | 82 / not run |" in compact
     assert "| fm NFE 10 |" not in md and "| fm NFE 10 |" not in compact  # nothing of fm run: no row
     assert summary["ladder"]["fm NFE 10"]["drawer-open"] is None
@@ -64,14 +64,14 @@ def test_the_seed_table_gathers_each_cells_seeds(tmp_path):
     _result(res / "seeds" / "metaworld-plate-slide-cfm-seed1.json", 40)
     _result(res / "ladder" / "metaworld-plate-slide-fm.json", 10)  # fm: no second seed, no row
     sd = ladder_report.seeds(res)
-    assert set(sd) == {"KoopmanFlow NFE 1", "cfm NFE 1"}
-    kf = sd["KoopmanFlow NFE 1"]
+    assert set(sd) == {"KoopmanFlow (w/o L_decoupled) NFE 1", "cfm NFE 1"}
+    kf = sd["KoopmanFlow (w/o L_decoupled) NFE 1"]
     assert kf["drawer-open"]["seeds"] == {0: 80.0, 1: 60.0} and kf["drawer-open"]["mean"] == 70.0
     assert kf["MetaWorld mean"] == 75.0  # (85 + 65) / 2 over the six tasks
     cfm = sd["cfm NFE 1"]
     assert cfm["plate-slide"]["mean"] == 70.0 and cfm["MetaWorld mean"] is None  # one task has two seeds, five one
     md = ladder_report.markdown_seeds(sd)
-    assert "| KoopmanFlow NFE 1 | 80 / 60 (70) |" in md and "| cfm NFE 1 | 60 | 60 | 60 | 60 / 80 (70) |" in md
+    assert "| KoopmanFlow (w/o L_decoupled) NFE 1 | 80 / 60 (70) |" in md and "| cfm NFE 1 | 60 | 60 | 60 | 60 / 80 (70) |" in md
     assert md.splitlines()[-1].endswith("| - |")
 
 
@@ -81,7 +81,7 @@ def test_the_seed_table_has_a_laptop_column_only_where_a_laptop_cell_has_two_see
     _result(res / "ladder" / "dexart-laptop-koopmanflow-unseen.json", 41)
     _result(res / "seeds" / "dexart-laptop-koopmanflow-seen-seed1.json", 43)
     sd = ladder_report.seeds(res)
-    kf = sd["KoopmanFlow NFE 1"]
+    kf = sd["KoopmanFlow (w/o L_decoupled) NFE 1"]
     assert kf["dexart-laptop seen"]["seeds"] == {0: 94.0, 1: 86.0} and kf["dexart-laptop seen"]["mean"] == 90.0
     assert kf["dexart-laptop unseen"]["seeds"] == {0: 82.0} and kf["MetaWorld mean"] is None
     md = ladder_report.markdown_seeds(sd)
@@ -122,3 +122,39 @@ def test_the_bucket_summary_is_the_result_files(tmp_path):
         assert bucket_summary.summarise() == committed
     finally:
         os.chdir(cwd)
+
+
+def _masked(path: Path, successes: int, mask=(True, True, False), n: int = 50) -> None:
+    _result(path, successes, n)
+    d = json.loads(path.read_text())
+    var = [k for k, b in enumerate(mask) if not b]
+    d["checkpoint"]["frequency_masks"] = {"readout": {"mask": list(mask), "bins_kept": [k for k, b in enumerate(mask) if b],
+                                                      "bins_variant": var, "variant_empty": not var}}
+    path.write_text(json.dumps(d))
+
+
+def test_the_bucket_claim_pools_the_cells_and_applies_the_preregistered_rule(tmp_path):
+    res = tmp_path / "results"
+    d = res / "bucket-claim"
+    for s in (0, 1, 2):
+        for inst in ("seen", "unseen"):
+            _masked(d / f"koopmanflow-seed{s}-{inst}.json", 30)
+            if (s, inst) != (2, "unseen"):
+                _masked(d / f"cfm-seed{s}-{inst}.json", 25, mask=(True, True, True))
+    _masked(d / "dmd_identity-seed0-seen.json", 20)
+    bc = ladder_report.bucket_claim(res)
+    assert bc["verdict"] is None  # cfm lacks a cell: no verdict yet
+    assert "not yet" in ladder_report.markdown_claim(bc)
+    _masked(d / "cfm-seed2-unseen.json", 25)
+    bc = ladder_report.bucket_claim(res)
+    kf, cf = bc["methods"]["KoopmanFlow (w/o L_decoupled) NFE 1"], bc["methods"]["cfm NFE 1"]
+    assert (kf["successes"], kf["episodes"], cf["successes"]) == (180, 300, 150)
+    v = bc["verdict"]
+    assert v["gap_points"] == 10.0 and v["verdict"] == "supports the paper"  # +10 is the rule's edge: supports
+    assert abs(v["se_points"] - 100 * (0.6 * 0.4 / 300 + 0.5 * 0.5 / 300) ** 0.5) < 0.06
+    md = ladder_report.markdown_claim(bc)
+    assert "| KoopmanFlow with K_loc = I | 40 |" in md and "kept 0,1 / var 2" in md and "var EMPTY" in md
+    _masked(d / "koopmanflow-seed2-unseen.json", 0)  # 150 / 300: a gap of 0 contradicts
+    assert ladder_report.bucket_claim(res)["verdict"]["verdict"] == "contradicts the paper"
+    _masked(d / "koopmanflow-seed2-unseen.json", 20)  # 170 / 300: +6.7 is inconclusive
+    assert ladder_report.bucket_claim(res)["verdict"]["verdict"] == "inconclusive"

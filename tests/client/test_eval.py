@@ -37,6 +37,10 @@ def test_in_process_and_served_give_the_same_episodes(procs, tiny_ckpt, tmp_path
     assert a["instances"] == "unseen" and a["nfe"] == 1 and a["episodes"] == 2
     assert 0.0 <= a["success_rate"] <= a["ever_success_rate"] <= 1.0
     assert b["latency_ms"]["p50"] > 0 and b["failures"] == 0 and b["holds"] == 0
+    # what made the cell: the frozen mask per HKFFN layer, the readout, T
+    ck = a["checkpoint"]
+    assert ck["horizon"] == 4 and ck["readout"]["dmd_step"] == "onestep" and ck["readout"]["dmd_rank"] == 0
+    assert len(ck["frequency_masks"]["readout"]["mask"]) == 3 and ck == b["checkpoint"]
 
 
 def test_bad_arguments_are_clear_errors(procs, tiny_ckpt, tmp_path):

@@ -5,7 +5,8 @@ import itertools
 import pytest
 import torch
 
-from koopmanflow.policy.hkffn import FourierFilter, HybridKoopmanFFN, energy_mask, parseval_weights
+from koopmanflow.policy.hkffn import (FourierFilter, HybridKoopmanFFN, describe_mask, energy_mask, mask_line,
+                                      parseval_weights)
 
 
 def test_split_is_exact():
@@ -90,20 +91,21 @@ def test_projector_follows_any_change_of_the_mask():
         assert torch.allclose(f(h)[0], ref, atol=1e-12)
 
 
-def _perturbed_hkffn(seed: int = 0, dynamic_dim: int = 24, dmd_step: str = "onestep") -> HybridKoopmanFFN:
+def _perturbed_hkffn(seed: int = 0, dynamic_dim: int = 24, dmd_step: str = "onestep", dmd_rank: int = 0) -> HybridKoopmanFFN:
     torch.manual_seed(seed)
     hk = HybridKoopmanFFN(32, 5, 16, 0.85, 0.99, 16, dynamic_dim, 4, 1e-3, "gram", zero_init=False,
-                          dmd_step=dmd_step)
+                          dmd_step=dmd_step, dmd_rank=dmd_rank)
     with torch.no_grad():
         for p in hk.parameters():  # the zero-initialised MLP layers must count too
             p.add_(0.1 * torch.randn_like(p))
     return hk.eval()
 
 
-@pytest.mark.parametrize("dynamic_dim,dmd_step", [(24, "onestep"), (16, "onestep"), (16, "advance"),
-                                                  (24, "identity")])  # 16 == koopman_dim: the branches run stacked
-def test_folded_inference_path_equals_the_module_path(dynamic_dim, dmd_step):
-    hk = _perturbed_hkffn(dynamic_dim=dynamic_dim, dmd_step=dmd_step)
+@pytest.mark.parametrize("dynamic_dim,dmd_step,dmd_rank", [
+    (24, "onestep", 0), (16, "onestep", 0), (16, "advance", 0), (24, "identity", 0),
+    (16, "forecast", 0), (24, "forecast", 0), (16, "onestep", 2), (16, "forecast", 1)])  # 16 == koopman_dim: stacked
+def test_folded_inference_path_equals_the_module_path(dynamic_dim, dmd_step, dmd_rank):
+    hk = _perturbed_hkffn(dynamic_dim=dynamic_dim, dmd_step=dmd_step, dmd_rank=dmd_rank)
     h = torch.randn(3, 16, 32)
     ref_inv, ref_var, _ = hk(h)  # not folded: the module path
     hk.fold_for_inference()
@@ -151,3 +153,45 @@ def test_the_runtime_serves_the_folded_model(tmp_path):
     rt = PolicyRuntime.load(ckpt)
     hks = [m for m in rt.model.modules() if isinstance(m, HybridKoopmanFFN)]
     assert hks and all(m.folded is not None for m in hks) and not rt.model.training
+
+
+def test_min_variant_bins_always_give_the_top_bins_to_the_variant_branch():
+    # T = 4: bins DC, k = 1, Nyquist (weights 1, 2, 1); most energy low, as on the dexart demos
+    amp = torch.tensor([3.0, 1.0, 0.5])
+    assert energy_mask(amp, 0.99, 4).tolist() == [True, True, True]  # alpha keeps all: X_var = 0
+    assert energy_mask(amp, 0.99, 4, min_variant=1).tolist() == [True, True, False]
+    assert energy_mask(amp, 0.99, 4, min_variant=2).tolist() == [True, False, False]
+    assert energy_mask(amp, 0.5, 4, min_variant=1).tolist() == [True, False, False]  # alpha had dropped more
+    # energy at Nyquist: alpha keeps bin 2 alone, the cut takes it, the strongest bin below is kept
+    top = torch.tensor([0.1, 0.2, 5.0])
+    assert energy_mask(top, 0.8, 4).tolist() == [False, False, True]
+    assert energy_mask(top, 0.8, 4, min_variant=1).tolist() == [False, True, False]
+    with pytest.raises(ValueError, match="min_variant"):
+        energy_mask(amp, 0.8, 4, min_variant=3)
+    f = FourierFilter(4, alpha=1.0, min_variant=1).train()
+    f(torch.randn(8, 4, 16))
+    assert f.mask.tolist() == [True, True, False]  # the running mask too
+
+
+def test_the_model_config_takes_min_variant_bins_and_its_filters_follow():
+    from koopmanflow.policy.config import ConfigError, ModelConfig
+    from koopmanflow.policy.model import KoopmanFlowNet
+
+    with pytest.raises(ConfigError, match=r"min_variant_bins must be in \[0, 2\]"):
+        ModelConfig(min_variant_bins=3).validate()
+    cfg = ModelConfig(d_model=32, n_layers=1, n_heads=2, state_hidden=16, koopman_dim=16, dynamic_dim=16,
+                      alpha=1.0, min_variant_bins=2, hkffn_blocks="all")
+    m = KoopmanFlowNet(cfg, {"agent_pos": {"shape": [3]}}, 2)
+    masks = m.frequency_masks()
+    assert set(masks) == {"readout", "blocks.0.ffn"}
+    assert all(d["bins_variant"] == [1, 2] and not d["variant_empty"] for d in masks.values())
+
+
+def test_describe_mask_flags_an_empty_or_nyquist_only_variant_branch():
+    d = describe_mask(torch.tensor([True, True, True]))
+    assert d["variant_empty"] and d["bins_variant"] == [] and "EMPTY" in mask_line(d)
+    d = describe_mask([True, True, False])
+    assert d["variant_nyquist_only"] and not d["variant_empty"] and d["bins_kept"] == [0, 1]
+    assert mask_line(d) == "kept [0, 1], variant [2] (the Nyquist bin alone)"
+    d = describe_mask([True, False, False])
+    assert not d["variant_nyquist_only"] and d["bins_variant"] == [1, 2]

@@ -105,7 +105,20 @@ def test_warns_when_the_mask_leaves_the_variant_branch_idle(data, tmp_path, caps
     train(data, "tiny", tmp_path / "kept", steps=3, obs_keys=["agent_pos"], progress=False,
           overrides=kw["overrides"] + ["model.alpha=1.0"])
     err = capsys.readouterr().err
-    assert "frequency mask keeps every bin" in err and "alpha=1.0" in err
+    assert "frequency mask of readout keeps every bin" in err and "alpha=1.0" in err
+    assert "frequency mask frozen, readout: kept [0, 1, 2], variant [] (EMPTY" in err
+    # the frozen masks are recorded per HKFFN layer: losses.json, the checkpoint
+    h = json.loads((tmp_path / "kept" / "losses.json").read_text())
+    assert h["frequency_masks"]["readout"]["variant_empty"] is True
+    cfg = json.loads((tmp_path / "kept" / "ckpt" / "config.json").read_text())
+    assert cfg["frequency_masks"]["readout"]["bins_kept"] == [0, 1, 2]
+    # model.min_variant_bins gives the branch the Nyquist bin whatever alpha keeps: no warning
+    train(data, "tiny", tmp_path / "cut", steps=3, obs_keys=["agent_pos"], progress=False,
+          overrides=kw["overrides"] + ["model.alpha=1.0", "model.min_variant_bins=1"])
+    err = capsys.readouterr().err
+    assert "warning" not in err and "variant [2] (the Nyquist bin alone)" in err
+    cfg = json.loads((tmp_path / "cut" / "ckpt" / "config.json").read_text())
+    assert cfg["frequency_masks"]["readout"]["bins_variant"] == [2] and cfg["frequency_mask"] == [True, True, False]
 
 
 def test_the_online_teacher_is_the_student_without_gradient(data, tmp_path):
@@ -151,3 +164,20 @@ def test_val_data_trains_on_every_episode_and_validates_on_the_other(data, tmp_p
     other = write_zarr(tmp_path / "other.zarr", eps)
     with pytest.raises(ValueError, match="same env"):
         train(data, "tiny", tmp_path / "bad", steps=2, progress=False, val_data=other)
+
+
+@pytest.mark.parametrize("sets", [["model.dmd_step=forecast"], ["model.dmd_rank=2"],
+                                  ["model.dmd_step=forecast", "model.dmd_rank=1", "model.min_variant_bins=2"]])
+def test_the_predicting_readouts_train_and_serve(data, tmp_path, sets):
+    h = train(data, "tiny", tmp_path / "run", steps=30, progress=False, obs_keys=["agent_pos"],
+              overrides=["train.batch_size=16", "train.log_every=10", "train.ckpt_every=100", *sets])
+    losses = [r["loss"] for r in h["train"]]
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
+    model, cfg = load_checkpoint(tmp_path / "run")
+    for s in sets:
+        key, val = s.split("=")
+        assert str(cfg["model"][key.split(".")[1]]) == val
+    rt = PolicyRuntime.load(tmp_path / "run")  # the folded serving path
+    obs = {"agent_pos": np.zeros((2, 2, rt.obs_spec["agent_pos"]["shape"][0]), np.float32)}
+    out = rt.predict(obs, seeds=[0, 1])
+    assert np.isfinite(out["actions"]).all() and np.isfinite(out["energy_var"]).all()

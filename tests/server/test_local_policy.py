@@ -38,6 +38,9 @@ def test_served_checkpoint_answers_a_client(ckpt, serve_dummy):
     with PolicyClient.connect(settings=TransportSettings(connect=[ep], listen=[])) as c:
         md = c.metadata
         assert c.keys.policy == "tiny-test" and md == p.metadata
+        # the frozen masks per HKFFN layer reach the client in the meta (kf-serve's, over Zenoh)
+        mask = md.extra["freq_masks"]["readout"]
+        assert mask["mask"] == md.extra["freq_mask"] and set(mask) >= {"bins_kept", "bins_variant", "variant_empty"}
         obs = {"agent_pos": np.zeros((md.n_obs_steps, 7), np.float32),
                "point_cloud": np.zeros((md.n_obs_steps, 64, 3), np.float32)}
         a = c.act(obs, seed=3)
