@@ -82,7 +82,7 @@ class ModelConfig:
     min_variant_bins: int = 0
     """ours: the top k frequency bins always go to the variant branch, whatever alpha keeps (0: the
     paper's alpha rule alone). At T = 4 the bins are DC, k = 1 and Nyquist; 1 gives X_var the Nyquist
-    bin at least, 2 bins 1 and 2 (docs/model.md#the-frequency-mask-at-t--4)."""
+    bin at least, 2 bins 1 and 2 (docs/model.md: what the frozen mask means at T = 4)."""
     tau_w: int = 0
     """DMD window length; 0 means the paper's max(4, T // 4)."""
     koopman_recon: bool = False

@@ -16,8 +16,9 @@ Definitions (ours; the paper gives none in closed form):
   policy's rule would keep (bins by decreasing mean amplitude until they hold ``alpha`` of the
   Parseval energy; ``alpha`` from the recorded policy, default 0.85), inverse RFFT, energy = the sum of
   squares over action dimensions at each step.
-Steps of all episodes of all recordings are pooled. The PNG shows the first recording (or
-``--recording``): v_inv energy, v_var energy and the naive high-pass energy, events as dashed lines.
+Steps of all episodes of all recordings are pooled. The PNG shows the first ``--episodes-plotted``
+(4) episodes side by side, each on its own time axis: v_inv energy, v_var energy and the naive
+high-pass energy, the env's events (contact, grasp, release) as dashed lines in their colours.
 """
 
 from __future__ import annotations
@@ -275,30 +276,51 @@ def analyze(paths, *, alpha: float | None = None, window: int = 2) -> tuple[dict
     return res, all_eps
 
 
-def plot(eps: list[Episode], path: str | Path, recording: str | None = None, title: str = "") -> str:
-    """The paper-style figure of one recording: three energies, events as dashed lines."""
+EVENT_COLORS = {"contact": "tab:orange", "grasp": "tab:purple", "release": "tab:brown"}
+
+
+def plot(eps: list[Episode], path: str | Path, recording: str | None = None, title: str = "",
+         n_episodes: int = 4) -> str:
+    """A figure a person reads: ``n_episodes`` episodes side by side, each on its own time axis (the
+    step within the episode), three rows (v_inv energy, v_var energy, the naive high-pass energy of the
+    executed actions), the env's events marked where they happen (contact, grasp, release; each its
+    colour and named once in the legend). The episodes are the first ones of ``recording`` (default:
+    every recording, in order)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    rec_id = recording or (eps[0].recording if eps else None)
-    sel = [e for e in eps if e.recording == rec_id]
+    if n_episodes < 1:
+        raise ValueError(f"--episodes-plotted must be >= 1, got {n_episodes}")
+    sel = [e for e in eps if recording is None or e.recording == recording][:n_episodes]
     if not sel:
-        raise ValueError(f"no episodes of recording {rec_id!r} to plot")
-    fig, axes = plt.subplots(3, 1, figsize=(10, 6.5), sharex=True)
+        raise ValueError(f"no episodes of recording {recording!r} to plot" if recording else "no episodes to plot")
+    n = len(sel)
+    fig, axes = plt.subplots(3, n, figsize=(3.2 * n + 1.2, 6.5), sharex="col", sharey="row", squeeze=False)
     rows = (("e_inv", "v_inv energy", "tab:blue"), ("e_var", "v_var energy", "tab:red"),
-            ("e_naive", "naive high-pass energy", "tab:gray"))
-    for ax, (attr, label, color) in zip(axes, rows):
-        for e in sel:
-            ax.plot(e.steps, getattr(e, attr), color=color, lw=1.2)
-            for s in e.events:
-                ax.axvline(s, color="k", ls="--", lw=0.8, alpha=0.6)
-            ax.axvline(e.steps[0], color="tab:green", lw=0.6, alpha=0.4)
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("control step (recording timeline; dashed: env events, green: episode starts)")
-    fig.suptitle(title or f"recording {rec_id}")
-    fig.tight_layout()
+            ("e_naive", "naive high-pass\nenergy of the actions", "tab:gray"))
+    seen: set[str] = set()
+    for j, e in enumerate(sel):
+        t = e.steps - e.steps[0]
+        for i, (attr, label, color) in enumerate(rows):
+            ax = axes[i, j]
+            ax.plot(t, getattr(e, attr), color=color, lw=1.1)
+            for s, name in zip(e.events, e.names):
+                for kind in name.split(", "):
+                    seen.add(kind)
+                    ax.axvline(s - e.steps[0], color=EVENT_COLORS.get(kind, "k"), ls="--", lw=0.9, alpha=0.8)
+            ax.grid(alpha=0.3)
+            if j == 0:
+                ax.set_ylabel(label)
+        axes[0, j].set_title(f"episode {e.index}" + (f" ({len(e.events)} events)" if e.events else " (no events)"),
+                             fontsize=9)
+        axes[-1, j].set_xlabel("step in the episode")
+    handles = [Line2D([], [], color=EVENT_COLORS.get(k, "k"), ls="--", label=k) for k in sorted(seen)]
+    if handles:
+        fig.legend(handles=handles, loc="upper right", fontsize=8, ncol=len(handles))
+    fig.suptitle(title or "v_inv / v_var energies per episode, env events dashed", fontsize=10, x=0.4)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -318,12 +340,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--alpha", type=float, default=None, help="energy share of the dropped bins (default: the "
                     f"recorded policy's alpha, else {DEFAULT_ALPHA})")
     ap.add_argument("--window", type=int, default=2, help="control steps on each side of an event")
-    ap.add_argument("--recording", default=None, help="recording id to plot (default: the first)")
+    ap.add_argument("--recording", default=None, help="recording id to plot (default: every recording, in order)")
+    ap.add_argument("--episodes-plotted", type=int, default=4, metavar="N",
+                    help="episodes in the figure, each on its own time axis (default 4)")
     a = ap.parse_args(argv)
     try:
         res, eps = analyze(a.paths, alpha=a.alpha, window=a.window)
         if a.png:
-            res["png"] = plot(eps, a.png, a.recording)
+            res["png"] = plot(eps, a.png, a.recording, n_episodes=a.episodes_plotted)
     except (ValueError, FileNotFoundError) as e:
         print(f"kf-analyze: error: {e}", file=sys.stderr)
         return 2
