@@ -20,6 +20,7 @@ from koopmanflow.protocol.transport import DEFAULT_ENDPOINT, add_transport_args
 from koopmanflow.rerun_io import DEFAULT_WEB_PORT
 
 from .chunk import HandshakeError, PolicyError, PolicyTimeout
+from .executor import add_execution_args
 from .runner import make_env
 from .obs_stack import SpecMismatch
 
@@ -44,6 +45,8 @@ class ClientArgs:
     timeout: float = 1.0
     retries: int = 1
     prefetch: int = 0
+    delay_steps: int = 0  # client/executor.py: the chunk asked at t is usable from t + delay_steps
+    blend: str = "replace"  # client/executor.py BLENDS
     max_steps: int | None = None
     connect_timeout: float = 10.0
     zenoh_config: str | None = None
@@ -101,7 +104,8 @@ def run_client(args: ClientArgs) -> dict:
             summary = run_episodes(env, client, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,
                                    prefetch=args.prefetch, timeout=args.timeout, nfe=args.nfe,
                                    stop_on_success=args.stop_on_success, video_dir=args.video, env_id=args.env,
-                                   progress=args.progress, telemetry=telemetry)
+                                   progress=args.progress, telemetry=telemetry, delay_steps=args.delay_steps,
+                                   blend=args.blend)
             out = summary.to_dict()
             out["client"] = dict(client.counters)
     finally:
@@ -139,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--timeout", type=float, default=1.0, help="seconds per request before retry / failover / hold")
     ap.add_argument("--retries", type=int, default=1)
     ap.add_argument("--prefetch", type=int, default=0, help="ask for the next chunk this many steps early")
+    add_execution_args(ap)
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--connect-timeout", type=float, default=10.0)
     ap.add_argument("--busy-poll", action="store_true",
@@ -163,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         args = ClientArgs(env=a.env, episodes=a.episodes, connect=a.connect or [DEFAULT_CONNECT], mode=a.mode,
                           key=a.key, prefix=a.prefix, seed=a.seed, nfe=a.nfe, instances=a.instances, json=a.json,
                           video=a.video, timeout=a.timeout, retries=a.retries, prefetch=a.prefetch,
+                          delay_steps=a.delay_steps, blend=a.blend,
                           max_steps=a.max_steps, connect_timeout=a.connect_timeout, zenoh_config=a.zenoh_config,
                           low_latency=a.low_latency, shared_memory=a.shared_memory, busy_poll=a.busy_poll, stop_on_success=a.stop_on_success, progress=not a.no_progress,
                           rerun=a.rerun, rerun_web_port=a.rerun_web_port, image=a.image)

@@ -1,21 +1,46 @@
-"""`ChunkExecutor`: the receding-horizon schedule, with optional prefetch and a watchdog.
+"""`ChunkExecutor`: the receding-horizon schedule, delays, chunk joins, and a watchdog.
 
-Schedule. A chunk asked at step r holds ``actions[i]`` for step r + i. With ``prefetch`` k
-(0 <= k < n_action_steps) the executor asks for the next chunk k steps before the current one
-runs out, and uses that chunk for steps [r + k, r + k + n_action_steps) (within its horizon).
-Every action is looked up by ``step - r``: a chunk that arrives late has its past steps dropped,
-so an executed step is never replayed. k = 0 is the plain loop: ask, run n_action_steps, ask.
+Schedule. A chunk asked at step r holds ``actions[i]`` for step r + i. The executor keeps a queue of
+planned actions by step. Every chunk is asked with a *lead* L: the steps that will pass before it is
+used (``prefetch`` k, or ``delay_steps`` d, or, in real time, the measured delay). A chunk asked at
+r is used from step r + L, and the next one is asked ``s = min(n_action_steps, T - L)`` steps
+later, so each chunk runs s steps (its indices L .. L + s - 1) and the next one starts where its
+part ends: no gap, and an executed step is never replayed. L = 0 is the plain loop: ask, run
+n_action_steps, ask. The first chunk of an episode (nothing queued yet) is used at once: the robot
+waits at rest for it.
+
+Delays. Until a new chunk is usable the old one runs on (its later steps are in the queue).
+- ``delay_steps`` d (deterministic, for reproducible evaluation; the Kinetix protocol): the chunk
+  asked at step t becomes usable at step t + d, never earlier, and the env waits for it there if
+  the policy is slower than that.
+- ``realtime``: the env keeps its own clock (client/runner.py); ``act`` never waits for a chunk
+  while the queue has an action for this step, and otherwise at most ``wait`` seconds. A chunk that
+  arrives late is aligned by step index: the steps it missed are dropped.
+- Otherwise (the default, the env frozen while the server thinks) a chunk due at this step is
+  waited for, up to ``timeout``.
+
+Joins (``blend``), on the steps both the queue and a new chunk cover:
+- ``replace``: the new chunk's actions (the default, and the only join before this option);
+- ``weighted_average`` (0.3 old + 0.7 new), ``average`` (0.5 / 0.5), ``conservative`` (0.7 old +
+  0.3 new): LeRobot's aggregate functions of async inference, folded chunk after chunk;
+- ``temporal_ensemble``: ACT's temporal ensembling, every chunk's prediction for the step averaged
+  with weights exp(-m i), i = 0 the oldest, m = 0.01.
+A *seam* is the step at which a chunk's first action is executed; the runner measures the jumps
+there against those inside chunks.
 
 Safety. A chunk with any NaN/inf is rejected whole. Each action is clipped to [low, high]. When no
-valid chunk covers the current step after waiting ``timeout`` seconds in this step, the watchdog returns the last
-executed action (the hold action; ``safe_action`` before the first) and counts a hold; the request
-keeps running in the background and its chunk is used, aligned, when it arrives.
+action is queued for a step (no chunk yet, or requests failing), the watchdog returns the last
+executed action (the hold action; ``safe_action`` before the first) and counts a hold; a request
+keeps running in the background and its chunk is used, aligned, when it arrives. ``reset`` starts a
+new generation: a chunk asked before it is never executed.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -24,6 +49,12 @@ import numpy as np
 from .chunk import Chunk, ChunkSource
 
 log = logging.getLogger("koopmanflow.client")
+
+BLENDS: tuple[str, ...] = ("replace", "weighted_average", "average", "conservative", "temporal_ensemble")
+AGGREGATE_WEIGHTS = {"weighted_average": (0.3, 0.7), "average": (0.5, 0.5), "conservative": (0.7, 0.3)}
+"""(weight of the queued action, weight of the new chunk's) for LeRobot's aggregate functions."""
+TEMPORAL_ENSEMBLE_M = 0.01
+"""ACT's temporal ensembling constant: weights exp(-m i) over a step's predictions, oldest first."""
 
 
 @dataclass
@@ -36,10 +67,20 @@ class ExecutorStats:
     failures: int = 0  # requests that raised (timeouts, refusals)
     retries: int = 0
     failovers: int = 0
-    dropped_steps: int = 0  # chunk steps skipped because the chunk arrived late
+    dropped_steps: int = 0  # chunk steps skipped because the chunk arrived after they were due
+    late_steps: int = 0  # steps the old chunk ran because the new one, already due, had not arrived
+    stale: int = 0  # chunks that arrived after every step they cover
     rtt_ms: list[float] = field(default_factory=list)
     infer_ms: list[float] = field(default_factory=list)
     last_error: str = ""
+
+
+@dataclass
+class _Request:
+    future: Future
+    asked: int  # the step whose observation it carries; actions[i] is for step asked + i
+    usable_from: int  # the first step it may be executed at
+    generation: int
 
 
 class ChunkExecutor:
@@ -48,7 +89,8 @@ class ChunkExecutor:
     def __init__(self, source: ChunkSource, low: np.ndarray | None = None, high: np.ndarray | None = None, *,
                  n_action_steps: int | None = None, prefetch: int = 0, timeout: float = 1.0,
                  safe_action: np.ndarray | None = None, nfe: int | None = None, seed: int | None = None,
-                 recording: str | None = None):
+                 recording: str | None = None, delay_steps: int = 0, blend: str = "replace",
+                 realtime: bool = False):
         md = source.metadata
         self.source = source
         self.horizon = md.horizon
@@ -57,7 +99,13 @@ class ChunkExecutor:
             raise ValueError(f"n_action_steps {self.n_action_steps} must be in [1, horizon={self.horizon}]")
         if not 0 <= prefetch < self.n_action_steps:
             raise ValueError(f"prefetch {prefetch} must be in [0, n_action_steps={self.n_action_steps})")
-        self.prefetch = int(prefetch)
+        if not 0 <= delay_steps < self.horizon:
+            raise ValueError(f"delay_steps {delay_steps} must be in [0, horizon={self.horizon}): a chunk asked at "
+                             f"step t covers t .. t + {self.horizon - 1}, so a larger delay leaves it nothing to run")
+        if blend not in BLENDS:
+            raise ValueError(f"blend {blend!r} is unknown; expected one of {', '.join(BLENDS)}")
+        self.prefetch, self.delay_steps, self.blend, self.realtime = int(prefetch), int(delay_steps), blend, bool(realtime)
+        self.lead = max(self.prefetch, self.delay_steps)
         self.timeout = float(timeout)
         A = md.action_dim
         self.low = np.full(A, -np.inf, np.float32) if low is None else np.asarray(low, np.float32).reshape(A)
@@ -66,74 +114,119 @@ class ChunkExecutor:
             safe_action = np.clip(np.zeros(A, np.float32), self.low, self.high)
         self.safe_action = np.asarray(safe_action, np.float32).reshape(A)
         self.nfe, self.seed, self.recording = nfe, seed, recording
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kf-request")
+        # enough workers for every chunk in flight at the longest lead (T - 1 steps, one ask a step)
+        self._pool = ThreadPoolExecutor(max_workers=self.horizon, thread_name_prefix="kf-request")
         self.stats = ExecutorStats()
+        self.generation = 0
+        self.seam = False  # whether the last act() executed a chunk's first action
         self.reset()
 
+    # ------------------------------------------------------------------ schedule
+    @property
+    def stride(self) -> int:
+        """Steps between two requests: min(n_action_steps, T - lead)."""
+        return max(1, min(self.n_action_steps, self.horizon - self.lead))
+
+    def set_lead(self, lead: int) -> None:
+        """Set the lead (real time: the measured delay in steps, from the runner); clipped to [0, T - 1]."""
+        self.lead = int(min(max(lead, self.delay_steps), self.horizon - 1))
+
     def reset(self, episode: int | str | None = None, seed: int | None = None) -> None:
-        """Forget the plan and any pending request (its reply will be ignored) for a new episode."""
+        """A new episode: forget the plan; a request still in flight belongs to the old generation and
+        its chunk is never executed."""
         self.episode = episode
         if seed is not None:
             self.seed = seed
-        self._plan: Chunk | None = None
-        self._plan_until = 0  # first step the plan does not cover
-        self._pending: tuple[Future, int, int] | None = None  # (future, asked at step, lead)
+        self.generation += 1
+        self._queue: dict[int, np.ndarray] = {}
+        self._te: dict[int, tuple[np.ndarray, float, int]] = {}  # temporal ensembling: (sum, weight sum, count)
+        self._seams: set[int] = set()
+        self._inflight: list[_Request] = []
+        self._next_ask: int | None = None  # None: ask when nothing is queued for the step
         self._hold = self.safe_action.copy()
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
 
     # ------------------------------------------------------------------ the one call per step
-    def act(self, obs: Mapping[str, np.ndarray], step: int) -> tuple[np.ndarray, bool]:
-        """(action for this step, held). ``obs`` is the stacked observation at ``step``."""
+    def act(self, obs: Mapping[str, np.ndarray], step: int, wait: float | None = None) -> tuple[np.ndarray, bool]:
+        """(action for this step, held). ``obs`` is the stacked observation at ``step``; ``wait`` caps
+        the seconds spent waiting for a chunk in this call (default ``timeout``)."""
         self.stats.steps += 1
-        # 1. a prefetch is due: ask k steps before the plan runs out
-        if (self.prefetch and self._plan is not None and self._pending is None
-                and self._plan_until - self.prefetch <= step < self._plan_until):
-            self._ask(obs, step, lead=self._plan_until - step)
-        # 2. the plan does not cover this step: take the pending chunk, or ask now
-        if self._plan is None or step >= self._plan_until:
-            if self._pending is None:
-                self._ask(obs, step)
-            self._collect(step)
-        if self._plan is None or step >= self._plan_until:
+        wait = self.timeout if wait is None else float(wait)
+        self._collect(step, wait)
+        if (self._next_ask is not None and step >= self._next_ask) or (step not in self._queue and not self._inflight):
+            self._ask(obs, step)
+            self._collect(step, wait)
+        for s in [s for s in self._queue if s < step]:  # steps that passed unexecuted (a caller that skipped)
+            self._drop(s)
+        self.seam = step in self._seams
+        if step not in self._queue:
             self.stats.holds += 1
             return self._hold.copy(), True
-        a = self._plan.actions[step - self._plan.step]
+        a = self._queue[step]
+        self._drop(step)
         clipped = np.clip(a, self.low, self.high)
         if not np.array_equal(clipped, a):
             self.stats.clipped += 1
         self._hold = clipped.astype(np.float32, copy=True)
         return self._hold.copy(), False
 
+    def committed(self, start: int, n: int) -> np.ndarray:
+        """The queued actions for steps start .. start + n - 1 (what will run before a chunk asked now
+        is used), (k, A) for the first k <= n of them that are queued in a row."""
+        out = []
+        for s in range(start, start + n):
+            if s not in self._queue:
+                break
+            out.append(self._queue[s])
+        return np.asarray(out, np.float32).reshape(len(out), self.low.shape[0])
+
     # ------------------------------------------------------------------ internals
-    def _ask(self, obs: Mapping[str, np.ndarray], step: int, lead: int = 0) -> None:
+    def _drop(self, s: int) -> None:
+        self._queue.pop(s, None)
+        self._te.pop(s, None)
+        self._seams.discard(s)
+
+    def _ask(self, obs: Mapping[str, np.ndarray], step: int) -> None:
         snapshot = {k: np.array(v, copy=True) for k, v in obs.items()}  # the caller may reuse its buffers
+        if step in self._queue:  # the queue runs on meanwhile: the chunk is used after the lead
+            usable, self._next_ask = step + self.lead, step + self.stride
+        else:  # nothing to run: used at once; the next one is asked so that this one runs n_action_steps
+            usable, self._next_ask = step, step + max(1, self.n_action_steps - self.lead)
         fut = self._pool.submit(self.source.act, snapshot, episode=self.episode, step=step, nfe=self.nfe,
                                 seed=self.seed, recording=self.recording)
-        self._pending = (fut, step, lead)
+        self._inflight.append(_Request(fut, step, usable, self.generation))
 
-    def _collect(self, step: int) -> None:
-        """Wait up to `timeout` s for the pending chunk; install it (it may cover `step` or be stale)."""
-        if self._pending is not None:
-            fut, asked, lead = self._pending
+    def _collect(self, step: int, wait: float) -> None:
+        """Install the chunks in flight that are usable at ``step`` and have arrived, oldest first;
+        wait (up to ``wait`` s) for one that is due unless real time has an action queued."""
+        for req in list(self._inflight):
+            if req.usable_from > step:
+                continue
+            if not req.future.done() and (not self.realtime or step not in self._queue):
+                try:
+                    req.future.result(timeout=wait)
+                except FutureTimeout:
+                    pass
+                except Exception:  # noqa: BLE001 - reported below from the done future
+                    pass
+            if not req.future.done():
+                if step in self._queue:
+                    self.stats.late_steps += 1
+                return  # still running: the queue (or a hold) covers this step; look again next step
+            self._inflight.remove(req)
             try:
-                chunk = fut.result(timeout=self.timeout)
-            except TimeoutError:
-                return  # still running: hold this step, look again next step
+                chunk = req.future.result()
             except Exception as e:  # PolicyTimeout, PolicyError, ...
-                self._pending = None
                 self.stats.failures += 1
                 self.stats.last_error = f"{type(e).__name__}: {e}"
-                log.warning("no chunk for step %d: %s", asked, e)
-                return
-            self._pending = None
-            self._install(chunk, asked, lead)
-            if self._plan is not None and step >= self._plan_until:  # valid but already stale
-                self._plan = None
-            return
+                log.warning("no chunk for step %d: %s", req.asked, e)
+                self._next_ask = step + 1 if step in self._queue else None  # ask again (now, if nothing runs)
+                continue
+            self._install(chunk, req, step)
 
-    def _install(self, chunk: Chunk, asked: int, lead: int) -> None:
+    def _install(self, chunk: Chunk, req: _Request, step: int) -> None:
         self.stats.rtt_ms.append(chunk.rtt_ms)
         self.stats.infer_ms.append(chunk.infer_ms)
         self.stats.retries += chunk.attempts - 1
@@ -142,11 +235,42 @@ class ChunkExecutor:
         if a.shape != (self.horizon, self.low.shape[0]) or not np.isfinite(a).all():
             self.stats.rejected += 1
             self.stats.last_error = f"chunk rejected: shape {a.shape} or non-finite values"
-            log.warning("rejected a chunk for step %d: shape %s, finite %s", asked, a.shape, bool(np.isfinite(a).all()))
+            log.warning("rejected a chunk for step %d: shape %s, finite %s", req.asked, a.shape,
+                        bool(np.isfinite(a).all()) if a.size else None)
+            self._next_ask = step + 1 if step in self._queue else None
             return
-        chunk.actions, chunk.step = a, asked
-        # a prefetched chunk starts where the current plan ends (lead steps after it was asked)
-        start = asked + lead
-        until = min(asked + self.horizon, start + self.n_action_steps)
+        if req.generation != self.generation:  # asked in an episode that has ended (reset drops these)
+            return
+        chunk.actions, chunk.step = a, req.asked
+        start, end = max(step, req.usable_from), req.asked + self.horizon
+        self.stats.dropped_steps += max(0, min(start, end) - req.usable_from)
+        if start >= end:
+            self.stats.stale += 1
+            return
         self.stats.chunks += 1
-        self._plan, self._plan_until = chunk, until
+        self._seams.add(start)
+        for s in range(start, end):
+            new = a[s - req.asked]
+            old = self._queue.get(s)
+            if self.blend == "temporal_ensemble":
+                tot, wsum, n = self._te.get(s, (np.zeros_like(new, dtype=np.float64), 0.0, 0))
+                w = math.exp(-TEMPORAL_ENSEMBLE_M * n)
+                tot, wsum = tot + w * new, wsum + w
+                self._te[s] = (tot, wsum, n + 1)
+                self._queue[s] = (tot / wsum).astype(np.float32)
+            elif old is None or self.blend == "replace":
+                self._queue[s] = new
+            else:
+                w_old, w_new = AGGREGATE_WEIGHTS[self.blend]
+                self._queue[s] = (w_old * old + w_new * new).astype(np.float32)
+
+
+def add_execution_args(ap) -> None:
+    """kf-client's and kf-eval's flags for how chunks are executed (one definition for both)."""
+    ap.add_argument("--delay-steps", type=int, default=0, metavar="D",
+                    help="deterministic inference delay: the chunk asked at step t is usable from step t + D, and the "
+                         "old chunk runs meanwhile (reproducible evaluation under latency; default 0: the env waits)")
+    ap.add_argument("--blend", choices=BLENDS, default="replace",
+                    help="how a new chunk joins the queued actions on the steps both cover: replace (default), "
+                         "LeRobot's weighted_average (0.3 old / 0.7 new), average, conservative (0.7 / 0.3), or "
+                         "ACT's temporal_ensemble (weights exp(-0.01 i))")

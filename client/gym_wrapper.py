@@ -9,7 +9,9 @@
 
 Inside: the last n_obs_steps observations are stacked, a ChunkExecutor runs the receding-horizon
 schedule, and every action is finite and clipped to the env's action space before it reaches the
-env. ``info["policy"]`` says whether the step was held by the watchdog.
+env. ``info["policy"]`` says whether the step was held by the watchdog and whether it was a seam
+(the first action of a new chunk). ``delay_steps``, ``blend`` and ``realtime`` are the executor's
+(client/executor.py): how a new chunk waits, and how it joins the one before.
 
 With ``telemetry`` (a client/telemetry.py ClientTelemetry) every step is logged to the session's Rerun
 recording, on a session-wide ``step`` timeline (episode e's step t is ``offset_e + t``), and each
@@ -46,7 +48,7 @@ class _TimelineSource:
 class PolicyEnv(gymnasium.Wrapper):
     def __init__(self, env: gymnasium.Env, source: ChunkSource, *, prefetch: int = 0, timeout: float = 1.0,
                  nfe: int | None = None, recording: str | None = None, safe_action: np.ndarray | None = None,
-                 telemetry=None):
+                 telemetry=None, delay_steps: int = 0, blend: str = "replace", realtime: bool = False):
         super().__init__(env)
         meta = source.metadata
         check_env_spec(env.observation_space, env.action_space, meta)
@@ -60,7 +62,8 @@ class PolicyEnv(gymnasium.Wrapper):
             recording = recording or telemetry.recording_id
         asked = _TimelineSource(source, self._offsets) if recording else source
         self.executor = ChunkExecutor(asked, low, high, prefetch=prefetch, timeout=timeout, nfe=nfe,
-                                      recording=recording, safe_action=safe_action)
+                                      recording=recording, safe_action=safe_action, delay_steps=delay_steps,
+                                      blend=blend, realtime=realtime)
         self.stack = ObsStack(meta)
         self.session_id = uuid.uuid4().hex[:8]
         self.episode_index = -1
@@ -98,7 +101,7 @@ class PolicyEnv(gymnasium.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(a)
         self.stack.push(obs)
         info = dict(info)
-        info["policy"] = {"held": held, "step": self.t, "action": a}
+        info["policy"] = {"held": held, "step": self.t, "action": a, "seam": self.executor.seam}
         if self.telemetry is not None:
             st = self.executor.stats
             rtt = st.rtt_ms[-1] if st.chunks > chunks and st.rtt_ms else None

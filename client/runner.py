@@ -60,6 +60,11 @@ class EpisodeResult:
     video: str | None = None
     ever_success: bool = False  # the criterion held at some step (a transient success counts here)
     actions_sha1: str = ""  # digest of the executed actions (float32): equal digests, equal episodes
+    first_success_step: int | None = None  # the first step the criterion held (time to success), None if never
+    seams: int = 0  # steps that executed a new chunk's first action
+    seam_jump: float = 0.0  # mean |delta a| at those steps (action-range units, see seam_stats)
+    within_jump: float = 0.0  # mean |delta a| at the other executed steps
+    max_jump: float = 0.0  # the largest |delta a| of the episode
 
 
 @dataclass
@@ -85,6 +90,14 @@ class RunSummary:
     last_error: str = ""
     ever_success_rate: float = 0.0
     """share of episodes in which the success criterion held at some step (success_rate: at the last step)"""
+    seam_ratio: float | None = None
+    """mean |delta a| at chunk seams / mean |delta a| within chunks, pooled over the episodes (seam_stats)"""
+    max_jump: float = 0.0
+    """the largest |delta a| of any executed step (action-range units)"""
+    mean_time_to_success: float | None = None
+    """mean first step at which the criterion held, over the episodes where it did"""
+    late_steps: int = 0
+    dropped_steps: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -96,6 +109,31 @@ class RunSummary:
                 f"length mean {self.mean_length:.1f}; latency p50 {lat['p50']:.2f} ms, p90 {lat['p90']:.2f} ms, "
                 f"p99 {lat['p99']:.2f} ms over {self.chunks} chunk(s); holds {self.holds}, retries {self.retries}, "
                 f"failovers {self.failovers}, clipped {self.clipped}, rejected {self.rejected_chunks}")
+
+
+def seam_stats(actions: np.ndarray, seams: np.ndarray, held: np.ndarray, scale: np.ndarray) -> dict[str, float]:
+    """Jumps of one episode's executed actions (L, A): |delta a|_t = mean over dims of |a_t - a_{t-1}| / scale
+    (scale: the action space's range, so that every dimension counts alike), split into the seam steps
+    (a new chunk's first action) and the others; steps held by the watchdog (and the one after a hold)
+    are left out of both. Returns sums and counts, so that episodes pool (``pool_seams``)."""
+    a = np.asarray(actions, np.float64)
+    if len(a) < 2:
+        return {"seam_sum": 0.0, "seam_n": 0, "within_sum": 0.0, "within_n": 0, "max_jump": 0.0}
+    d = (np.abs(np.diff(a, axis=0)) / scale).mean(axis=1)  # delta at steps 1..L-1
+    ok = ~(np.asarray(held[1:], bool) | np.asarray(held[:-1], bool))
+    sm = np.asarray(seams[1:], bool) & ok
+    wm = ~np.asarray(seams[1:], bool) & ok
+    return {"seam_sum": float(d[sm].sum()), "seam_n": int(sm.sum()), "within_sum": float(d[wm].sum()),
+            "within_n": int(wm.sum()), "max_jump": float(d[ok].max()) if ok.any() else 0.0}
+
+
+def pool_seams(stats: list[dict]) -> float | None:
+    """The seam ratio over episodes: (seam sum / seam count) / (within sum / within count)."""
+    sn, wn = sum(s["seam_n"] for s in stats), sum(s["within_n"] for s in stats)
+    ss, ws = sum(s["seam_sum"] for s in stats), sum(s["within_sum"] for s in stats)
+    if not sn or not wn or ws <= 0:
+        return None
+    return (ss / sn) / (ws / wn)
 
 
 def _save_gif(frames: list[np.ndarray], path: Path, fps: int = 20) -> str | None:
@@ -112,16 +150,23 @@ def _save_gif(frames: list[np.ndarray], path: Path, fps: int = 20) -> str | None
 def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, max_steps: int | None = None,
                  prefetch: int = 0, timeout: float = 1.0, nfe: int | None = None, stop_on_success: bool = False,
                  video_dir: str | Path | None = None, env_id: str = "", progress: bool = False,
-                 recording: str | None = None, telemetry=None) -> RunSummary:
+                 recording: str | None = None, telemetry=None, delay_steps: int = 0,
+                 blend: str = "replace") -> RunSummary:
     """Run ``episodes`` episodes (seeds seed, seed+1, ...) and summarise them.
 
     telemetry: an optional ClientTelemetry (client/telemetry.py) that logs every step to Rerun.
+    delay_steps, blend: the executor's (client/executor.py).
     """
     penv = env if isinstance(env, PolicyEnv) else PolicyEnv(env, source, prefetch=prefetch, timeout=timeout, nfe=nfe,
-                                                            recording=recording, telemetry=telemetry)
+                                                            recording=recording, telemetry=telemetry,
+                                                            delay_steps=delay_steps, blend=blend)
     cap = max_steps or 100_000  # envs truncate themselves at their horizon; this is only a safety net
     ex = penv.executor
+    space = penv.action_space
+    rng = np.asarray(space.high, np.float64) - np.asarray(space.low, np.float64)
+    scale = np.where(np.isfinite(rng) & (rng > 0), rng, 1.0)
     results: list[EpisodeResult] = []
+    seam_parts: list[dict] = []
     t_run = time.perf_counter()
     bar = None
     if progress:
@@ -136,13 +181,21 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         frames = [penv.render()] if video_dir else []
         success, reward, steps = bool(info.get("success", False)), 0.0, 0
         ever = success
+        first = 0 if success else None
         digest = hashlib.sha1()
+        acts, seams, held = [], [], []
         while steps < cap:
             obs, r, terminated, truncated, info = penv.step()
-            digest.update(np.asarray(info["policy"]["action"], np.float32).tobytes())
+            pol = info["policy"]
+            digest.update(np.asarray(pol["action"], np.float32).tobytes())
+            acts.append(np.asarray(pol["action"], np.float32))
+            seams.append(bool(pol.get("seam", False)))
+            held.append(bool(pol["held"]))
             steps += 1
             reward += float(r)
             success = bool(info.get("success", False))  # judged at the last step
+            if success and first is None:
+                first = steps
             ever = ever or success
             if video_dir:
                 frames.append(penv.render())
@@ -151,9 +204,13 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         video = None
         if video_dir and frames and frames[0] is not None:
             video = _save_gif(frames, Path(video_dir) / f"{env_id or 'env'}_ep{i:03d}_seed{seed + i}.gif")
+        sj = seam_stats(np.stack(acts) if acts else np.zeros((0, 1)), np.array(seams), np.array(held), scale)
+        seam_parts.append(sj)
         results.append(EpisodeResult(index=i, seed=seed + i, success=success, steps=steps, reward=reward,
                                      holds=ex.stats.holds - holds0, wall_s=time.perf_counter() - t0, video=video,
-                                     ever_success=ever, actions_sha1=digest.hexdigest()))
+                                     ever_success=ever, actions_sha1=digest.hexdigest(), first_success_step=first,
+                                     seams=sj["seam_n"], seam_jump=sj["seam_sum"] / max(1, sj["seam_n"]),
+                                     within_jump=sj["within_sum"] / max(1, sj["within_n"]), max_jump=sj["max_jump"]))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(success=f"{np.mean([r.success for r in results]):.0%}")
@@ -169,5 +226,9 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         latency_ms=_pct(s.rtt_ms), server_infer_ms=_pct(s.infer_ms), steps=s.steps, chunks=s.chunks,
         holds=s.holds, retries=s.retries, failovers=s.failovers, failures=s.failures, clipped=s.clipped,
         rejected_chunks=s.rejected, wall_s=time.perf_counter() - t_run, per_episode=results, last_error=s.last_error,
+        seam_ratio=pool_seams(seam_parts), max_jump=max((p["max_jump"] for p in seam_parts), default=0.0),
+        mean_time_to_success=(float(np.mean([r.first_success_step for r in results if r.first_success_step is not None]))
+                              if any(r.first_success_step is not None for r in results) else None),
+        late_steps=s.late_steps, dropped_steps=s.dropped_steps,
     )
 

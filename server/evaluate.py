@@ -35,6 +35,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from koopmanflow.client.executor import add_execution_args
+
 BUNDLED_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "dexart-bucket-small"
 """The checkpoint kf-eval and `make demo` use when none is named (in the source tree)."""
 DEFAULT_SEED = 100_000
@@ -106,7 +108,8 @@ def _start_server(ckpt: Path, nfe: int | None, threads: int, timeout: float = 12
 
 def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: int | None = None,
              instances: str | None = None, seed: int = DEFAULT_SEED, video: str | None = None, serve: bool = False,
-             threads: int = 1, max_steps: int | None = None, progress: bool = True) -> dict[str, Any]:
+             threads: int = 1, max_steps: int | None = None, progress: bool = True, delay_steps: int = 0,
+             blend: str = "replace") -> dict[str, Any]:
     """Run the episodes and return the result record (what ``--json`` writes)."""
     from koopmanflow.client.runner import make_env, run_episodes
 
@@ -144,7 +147,7 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
         try:
             summary = run_episodes(env, source, episodes=episodes, seed=seed, nfe=nfe, video_dir=video,
                                    env_id=env_id, progress=progress, max_steps=max_steps,
-                                   timeout=5.0 if serve else 60.0)
+                                   timeout=5.0 if serve else 60.0, delay_steps=delay_steps, blend=blend)
         finally:
             if serve:
                 source.close()
@@ -158,7 +161,9 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
                 server.kill()
     md = source.metadata
     per = [{"seed": r.seed, "success": r.success, "ever_success": r.ever_success, "length": r.steps,
-            "return": r.reward, "actions_sha1": r.actions_sha1} for r in summary.per_episode]
+            "return": r.reward, "actions_sha1": r.actions_sha1, "first_success_step": r.first_success_step,
+            "holds": r.holds, "seams": r.seams, "seam_jump": r.seam_jump, "within_jump": r.within_jump,
+            "max_jump": r.max_jump} for r in summary.per_episode]
     n_ok = sum(p["success"] for p in per)
     return {
         "command": shlex.join(["kf-eval", *sys.argv[1:]]) if Path(sys.argv[0]).name == "kf-eval" else None,
@@ -169,7 +174,12 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
         "successes": n_ok, "ever_success_rate": summary.ever_success_rate,
         "mean_length": summary.mean_length, "max_steps": max_steps,
         "latency_ms": summary.latency_ms, "holds": summary.holds, "clipped": summary.clipped,
-        "failures": summary.failures, "wall_s": round(time.perf_counter() - t0, 2), "per_episode": per,
+        "failures": summary.failures, "wall_s": round(time.perf_counter() - t0, 2),
+        "execution": {"timing": "delay-steps" if delay_steps else "frozen", "delay_steps": delay_steps,
+                      "blend": blend, "n_action_steps": md.n_action_steps, "seam_ratio": summary.seam_ratio,
+                      "max_jump": summary.max_jump, "mean_time_to_success": summary.mean_time_to_success,
+                      "late_steps": summary.late_steps, "dropped_steps": summary.dropped_steps},
+        "per_episode": per,
     }
 
 
@@ -209,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads of the policy (default 1)")
     ap.add_argument("--max-steps", type=int, default=None,
                     help="cut every episode after this many steps (quick checks; success is then judged there)")
+    add_execution_args(ap)
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -220,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         r = evaluate(a.ckpt, a.env, episodes=a.episodes, nfe=a.nfe, instances=a.instances, seed=a.seed,
                      video=a.video, serve=a.serve, threads=a.threads, max_steps=a.max_steps,
-                     progress=not a.no_progress)
+                     progress=not a.no_progress, delay_steps=a.delay_steps, blend=a.blend)
     except (ValueError, RuntimeError, KeyError) as e:
         print(f"kf-eval: error: {e}", file=sys.stderr)
         return 2

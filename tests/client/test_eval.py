@@ -51,3 +51,21 @@ def test_bad_arguments_are_clear_errors(procs, tiny_ckpt, tmp_path):
     rc, out = _run(procs, "--ckpt", tiny_ckpt(ENV_ID), "--env", "dexart-lapto")
     assert rc == 2 and "dexart-laptop" in out  # names the close match
     assert not (tmp_path / "x.json").exists()
+
+
+def test_a_delay_and_a_join_are_recorded_and_change_the_episode(procs, tiny_ckpt, tmp_path):
+    ck = tiny_ckpt(ENV_ID)
+    common = ["--ckpt", ck, "--env", ENV_ID, "--episodes", 1, "--max-steps", 24, "--seed", 3]
+    rc, out = _run(procs, *common, "--json", tmp_path / "d0.json")
+    assert rc == 0, out
+    rc, out = _run(procs, *common, "--json", tmp_path / "d2.json", "--delay-steps", 2, "--blend", "weighted_average")
+    assert rc == 0, out
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("d0.json", "d2.json"))
+    assert a["execution"]["timing"] == "frozen" and a["execution"]["delay_steps"] == 0
+    assert a["execution"]["blend"] == "replace" and a["execution"]["seam_ratio"] > 0
+    ex = b["execution"]
+    assert ex["timing"] == "delay-steps" and ex["delay_steps"] == 2 and ex["blend"] == "weighted_average"
+    assert ex["max_jump"] > 0 and b["per_episode"][0]["seams"] > 0 and b["holds"] == 0
+    assert a["per_episode"][0]["actions_sha1"] != b["per_episode"][0]["actions_sha1"]  # the delay is real
+    rc, out = _run(procs, *common, "--delay-steps", 4)  # T = 4: nothing of the chunk would be left to run
+    assert rc == 2 and "delay_steps 4 must be in [0, horizon=4)" in out

@@ -1,5 +1,6 @@
 """ChunkExecutor schedule, alignment, safety checks and watchdog, with an in-test chunk source."""
 
+import math
 import threading
 import time
 
@@ -83,13 +84,25 @@ def test_late_chunk_drops_the_steps_it_missed():
     assert src.asked == [0]
 
 
-def test_failed_request_holds_last_action_then_resumes():
+def test_a_failed_request_lets_the_old_chunk_run_on_then_resumes():
     src = StepSource(fail_steps={4})
     ex = ChunkExecutor(src, np.full(A, -100), np.full(A, 100), timeout=0.5)
     out = run(ex, 9)
-    assert out[3] == (3.0, False) and out[4] == (3.0, True)  # held the last executed action
-    assert out[5] == (5.0, False)  # asked again at step 5 and resumed aligned
-    assert ex.stats.failures == 1 and ex.stats.holds == 1 and "no replica" in ex.stats.last_error
+    assert out[3] == (3.0, False) and out[4] == (4.0, False)  # the chunk asked at 0 still covers step 4
+    assert out[5] == (5.0, False) and src.asked[:3] == [0, 4, 5]  # asked again at step 5, aligned
+    assert ex.stats.failures == 1 and ex.stats.holds == 0 and "no replica" in ex.stats.last_error
+
+
+def test_a_failed_request_with_nothing_queued_holds_the_last_action():
+    src = StepSource(fail_steps={0, 9})
+    ex = ChunkExecutor(src, np.full(A, -100), np.full(A, 100), timeout=0.5, n_action_steps=T,
+                       safe_action=np.array([-1.0, -1.0]))
+    out = run(ex, 11)
+    assert out[0] == (-1.0, True)  # no chunk yet: the safe action
+    assert out[1] == (1.0, False) and out[8] == (8.0, False)  # the chunk asked at 1 covers 1..8
+    assert out[9] == (8.0, True)  # the request at 9 failed and nothing is queued: the last action held
+    assert out[10] == (10.0, False) and src.asked == [0, 1, 9, 10]
+    assert ex.stats.failures == 2 and ex.stats.holds == 2
 
 
 def test_non_finite_chunk_is_rejected_and_first_hold_is_the_safe_action():
@@ -123,3 +136,127 @@ def test_bad_schedule_parameters_are_refused():
         ChunkExecutor(StepSource(), None, None, prefetch=N_ACT)
     with pytest.raises(ValueError, match="n_action_steps"):
         ChunkExecutor(StepSource(), None, None, n_action_steps=T + 1)
+
+
+# ---- delays, joins, seams, generations ----
+
+class SeqSource(StepSource):
+    """Chunk n (the n-th request) holds 100 * n + its index, so a join's mixture is visible."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.n = 0
+
+    def act(self, obs, *, step=0, **kw):
+        c = super().act(obs, step=step, **kw)
+        c.actions = (100.0 * self.n + np.arange(T, dtype=np.float32))[:, None].repeat(A, 1)
+        self.n += 1
+        return c
+
+
+@pytest.mark.parametrize("d", [0, 1, 2, 3, 4, 5, 6, 7])
+def test_a_delayed_chunk_is_used_d_steps_after_it_was_asked_and_the_old_one_runs_meanwhile(d):
+    src = StepSource()
+    ex = ChunkExecutor(src, np.full(A, -100), np.full(A, 100), delay_steps=d)
+    out = run(ex, 40)
+    assert [a for a, _ in out] == list(range(40)) and not any(h for _, h in out)  # aligned by step, no gap
+    s = min(N_ACT, T - d)  # each chunk runs s steps
+    assert ex.stride == s
+    asked = src.asked
+    assert all(b - a == s for a, b in zip(asked[1:], asked[2:]))
+    # the chunk asked at step t is first executed at t + d (a seam there), never earlier
+    seams = []
+    ex2 = ChunkExecutor(StepSource(), np.full(A, -100), np.full(A, 100), delay_steps=d)
+    for t in range(40):
+        ex2.act(OBS, t)
+        if ex2.seam:
+            seams.append(t)
+    assert seams[0] == 0 and all(t - d in ex2.source.asked for t in seams[1:])
+
+
+def test_a_delay_of_d_steps_at_t_4_executes_what_the_kinetix_protocol_does():
+    # T = 4, 3 executed: the first chunk runs its 3 steps (4 at d = 3), then d = 2 runs 2 steps a chunk
+    # (indices 2, 3) and d = 3 one (index 3)
+    meta = PolicyMetadata(name="s", obs_spec={"x": ArraySpec((1,))}, action_dim=A, horizon=4, n_action_steps=3)
+
+    class Four(SeqSource):
+        @property
+        def metadata(self):
+            return meta
+
+        def act(self, obs, *, step=0, **kw):
+            self.asked.append(step)
+            a = (100.0 * self.n + np.arange(4, dtype=np.float32))[:, None].repeat(A, 1)
+            self.n += 1
+            return Chunk(actions=a, energy_inv=np.zeros(4), energy_var=np.zeros(4), step=step)
+
+    for d, want_asked, want in ((2, [0, 1, 3, 5], [0, 1, 2, 102, 103, 202, 203, 302]),
+                                (3, [0, 1, 2, 3], [0, 1, 2, 3, 103, 203, 303, 403])):
+        src = Four()
+        ex = ChunkExecutor(src, None, None, delay_steps=d)
+        acts = [float(ex.act(OBS, t)[0][0]) for t in range(8)]
+        assert src.asked[:4] == want_asked and acts == want, (d, src.asked, acts)
+
+
+_E = math.exp(-0.01)
+
+
+@pytest.mark.parametrize("blend,mix", [
+    ("replace", lambda o, n: n),
+    # chunk 0 covers 0..7, chunk 1 (asked at 4) 4..11: on 4..7 both; LeRobot's weights 0.3 / 0.7 etc.
+    ("weighted_average", lambda o, n: 0.3 * o + 0.7 * n),
+    ("average", lambda o, n: 0.5 * o + 0.5 * n),
+    ("conservative", lambda o, n: 0.7 * o + 0.3 * n),
+    ("temporal_ensemble", lambda o, n: (o + _E * n) / (1 + _E)),  # ACT: weights exp(-0.01 i), oldest first
+])
+def test_joins_on_the_overlap_by_hand(blend, mix):
+    want = [0, 1, 2, 3, *(mix(s, 100 + s - 4) for s in (4, 5, 6, 7))]  # chunk 1 holds 100 + index, index 0 at step 4
+    src = SeqSource()
+    ex = ChunkExecutor(src, None, None, blend=blend)
+    acts = [float(ex.act(OBS, t)[0][0]) for t in range(8)]
+    assert acts == pytest.approx(want, rel=1e-6)
+    assert src.asked == [0, 4]
+
+
+def test_temporal_ensembling_folds_three_predictions():
+    src = SeqSource()
+    ex = ChunkExecutor(src, None, None, n_action_steps=2, blend="temporal_ensemble")
+    acts = [float(ex.act(OBS, t)[0][0]) for t in range(7)]
+    assert src.asked[:4] == [0, 2, 4, 6]
+    w = [math.exp(-0.01 * i) for i in range(3)]
+    # step 6: chunk 0 (index 6), chunk 1 (asked at 2: index 4 -> 104), chunk 2 (asked at 4: 202), chunk 3 (asked at 6: 300)
+    w4 = [math.exp(-0.01 * i) for i in range(4)]
+    preds6 = [6, 104, 202, 300]
+    assert acts[6] == pytest.approx(sum(a * b for a, b in zip(w4, preds6)) / sum(w4), rel=1e-6)
+    preds4 = [4, 102, 200]
+    assert acts[4] == pytest.approx(sum(a * b for a, b in zip(w, preds4)) / sum(w), rel=1e-6)
+
+
+def test_a_chunk_in_flight_at_a_reset_is_never_executed():
+    src = SeqSource()
+    src.gate.clear()
+    ex = ChunkExecutor(src, None, None, timeout=0.02)
+    a, held = ex.act(OBS, 0)  # asked at step 0 of episode 1; the server is slow
+    assert held
+    ex.reset(episode="e2")  # the episode ends while it is in flight
+    src.gate.set()
+    time.sleep(0.05)  # the old reply lands now
+    a, held = ex.act(OBS, 0)
+    assert not held and float(a[0]) == 100.0  # the new episode's own chunk (the second request), not chunk 0
+    assert ex.stats.chunks == 1
+
+
+def test_real_time_never_waits_while_the_queue_has_an_action():
+    src = StepSource(delay=0.2)
+    ex = ChunkExecutor(src, None, None, realtime=True, timeout=1.0)
+    a, held = ex.act(OBS, 0)  # nothing queued: waits for the first chunk
+    assert not held and float(a[0]) == 0.0
+    t0 = time.perf_counter()
+    for t in range(1, 6):  # the request at step 4 is slow; steps 4 and 5 run on the old chunk
+        a, held = ex.act(OBS, t)
+        assert not held and float(a[0]) == t
+    assert time.perf_counter() - t0 < 0.15 and ex.stats.late_steps >= 1
+    time.sleep(0.25)
+    a, held = ex.act(OBS, 6)
+    assert float(a[0]) == 6.0 and ex.seam  # the late chunk (asked at 4), aligned: index 2 at step 6
+    assert ex.stats.dropped_steps == 2

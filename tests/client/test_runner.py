@@ -87,3 +87,21 @@ def test_bad_observation_is_held_not_sent_to_the_model():
     assert info["policy"]["held"] and "non_finite" in env.executor.stats.last_error
     with pytest.raises(PolicyError):
         InProcessSource(DummyPolicy()).act({"agent_pos": np.zeros((1, S), np.float64)})
+
+
+def test_seam_stats_split_the_jumps_at_seams_from_those_inside_chunks():
+    from koopmanflow.client.runner import pool_seams, seam_stats
+
+    # one dim, range 2: steps 0..5, a chunk seam at step 3 (a jump of 1.0 = 0.5 range), inside 0.1 (0.05)
+    a = np.array([[0.0], [0.1], [0.2], [1.2], [1.3], [1.4]])
+    seams = np.array([True, False, False, True, False, False])
+    held = np.zeros(6, bool)
+    s = seam_stats(a, seams, held, np.array([2.0]))
+    assert s["seam_n"] == 1 and s["within_n"] == 4 and s["seam_sum"] == pytest.approx(0.5)
+    assert s["within_sum"] == pytest.approx(0.2) and s["max_jump"] == pytest.approx(0.5)
+    assert pool_seams([s]) == pytest.approx(0.5 / 0.05)
+    # a held step (and the one after it) counts on neither side
+    held[4] = True
+    s2 = seam_stats(a, seams, held, np.array([2.0]))
+    assert s2["within_n"] == 2 and s2["seam_n"] == 1
+    assert pool_seams([{"seam_sum": 0, "seam_n": 0, "within_sum": 1, "within_n": 1}]) is None  # no seam: no ratio
