@@ -47,6 +47,9 @@ class ClientArgs:
     prefetch: int = 0
     delay_steps: int = 0  # client/executor.py: the chunk asked at t is usable from t + delay_steps
     blend: str = "replace"  # client/executor.py BLENDS
+    max_obs_age_ms: float | None = None  # PolicyClient: never execute a chunk whose observation is older
+    realtime: bool = False  # client/runner.py: the env steps on the client's clock
+    control_hz: float | None = None  # the rate of --realtime (default: the env's own)
     max_steps: int | None = None
     connect_timeout: float = 10.0
     zenoh_config: str | None = None
@@ -93,7 +96,7 @@ def run_client(args: ClientArgs) -> dict:
     try:
         with PolicyClient.connect(args.key, settings=settings, prefix=args.prefix, timeout=args.timeout,
                                   retries=args.retries, connect_timeout=args.connect_timeout,
-                                  busy_poll=args.busy_poll) as client:
+                                  busy_poll=args.busy_poll, max_obs_age_ms=args.max_obs_age_ms) as client:
             md = client.metadata
             print(f"kf-client: {args.env} -> {client.keys.base} ({md.name}, replicas {client.live_replicas()}, "
                   f"T={md.horizon}, n_action_steps={md.n_action_steps}, n_obs_steps={md.n_obs_steps})", flush=True)
@@ -105,7 +108,7 @@ def run_client(args: ClientArgs) -> dict:
                                    prefetch=args.prefetch, timeout=args.timeout, nfe=args.nfe,
                                    stop_on_success=args.stop_on_success, video_dir=args.video, env_id=args.env,
                                    progress=args.progress, telemetry=telemetry, delay_steps=args.delay_steps,
-                                   blend=args.blend)
+                                   blend=args.blend, realtime=args.realtime, control_hz=args.control_hz)
             out = summary.to_dict()
             out["client"] = dict(client.counters)
     finally:
@@ -144,6 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--retries", type=int, default=1)
     ap.add_argument("--prefetch", type=int, default=0, help="ask for the next chunk this many steps early")
     add_execution_args(ap)
+    ap.add_argument("--max-obs-age-ms", type=float, default=None, metavar="MS",
+                    help="never execute a chunk that arrives more than MS after its observation was taken (the "
+                         "request counts as failed: the queued actions run on, else the arm holds); default: no limit")
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--connect-timeout", type=float, default=10.0)
     ap.add_argument("--busy-poll", action="store_true",
@@ -168,7 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         args = ClientArgs(env=a.env, episodes=a.episodes, connect=a.connect or [DEFAULT_CONNECT], mode=a.mode,
                           key=a.key, prefix=a.prefix, seed=a.seed, nfe=a.nfe, instances=a.instances, json=a.json,
                           video=a.video, timeout=a.timeout, retries=a.retries, prefetch=a.prefetch,
-                          delay_steps=a.delay_steps, blend=a.blend,
+                          delay_steps=a.delay_steps, blend=a.blend, max_obs_age_ms=a.max_obs_age_ms,
+                          realtime=a.realtime, control_hz=a.control_hz,
                           max_steps=a.max_steps, connect_timeout=a.connect_timeout, zenoh_config=a.zenoh_config,
                           low_latency=a.low_latency, shared_memory=a.shared_memory, busy_poll=a.busy_poll, stop_on_success=a.stop_on_success, progress=not a.no_progress,
                           rerun=a.rerun, rerun_web_port=a.rerun_web_port, image=a.image)

@@ -274,3 +274,8 @@ def add_execution_args(ap) -> None:
                     help="how a new chunk joins the queued actions on the steps both cover: replace (default), "
                          "LeRobot's weighted_average (0.3 old / 0.7 new), average, conservative (0.7 / 0.3), or "
                          "ACT's temporal_ensemble (weights exp(-0.01 i))")
+    ap.add_argument("--realtime", action="store_true",
+                    help="the env steps at a fixed rate on this machine's clock whether or not a chunk has arrived "
+                         "(the arm keeps moving while the server thinks); requests leave early by the measured delay")
+    ap.add_argument("--control-hz", type=float, default=None, metavar="HZ",
+                    help="the control rate of --realtime (default: the env's own, 1 / dt)")

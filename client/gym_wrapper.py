@@ -91,13 +91,15 @@ class PolicyEnv(gymnasium.Wrapper):
             self.telemetry.episode_start(self._offset, self.episode_index, seed)
         return obs, info
 
-    def step(self, action: np.ndarray | None = None):
-        """One env step with the policy's action (``action`` must be None: the policy drives)."""
+    def step(self, action: np.ndarray | None = None, wait: float | None = None):
+        """One env step with the policy's action (``action`` must be None: the policy drives). ``wait``:
+        the most seconds to wait for a chunk in this step (real time: what is left of the control
+        period; default the executor's timeout)."""
         if action is not None:
             raise ValueError("PolicyEnv.step() takes no action: the served policy chooses it; "
                              "step the inner env (env.env) to act yourself")
         chunks = self.executor.stats.chunks
-        a, held = self.executor.act(self.stack.stacked(), self.t)
+        a, held = self.executor.act(self.stack.stacked(), self.t, wait=wait)
         obs, reward, terminated, truncated, info = self.env.step(a)
         self.stack.push(obs)
         info = dict(info)

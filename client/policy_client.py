@@ -25,7 +25,7 @@ from typing import Mapping
 import numpy as np
 import zenoh
 
-from koopmanflow.protocol import (OVERLOADED, TOO_LARGE, ActReply, ActRequest, ErrorReply, Meta, PolicyKeys, PolicyMetadata,
+from koopmanflow.protocol import (OVERLOADED, STALE_OBS, TOO_LARGE, ActReply, ActRequest, ErrorReply, Meta, PolicyKeys, PolicyMetadata,
                                   ProtocolError, TransportSettings, decode_meta, decode_reply, decode_stats, encode,
                                   parse_policy_key)
 
@@ -63,11 +63,14 @@ class PolicyClient:
 
     def __init__(self, session: zenoh.Session, keys: PolicyKeys, metas: dict[str, Meta], *,
                  timeout: float = 1.0, retries: int = 1, pin_replica: str | None = None, owns_session: bool = True,
-                 busy_poll: bool = False):
+                 busy_poll: bool = False, max_obs_age_ms: float | None = None):
         if timeout <= 0:
             raise ValueError(f"timeout must be > 0 s, got {timeout}")
+        if max_obs_age_ms is not None and not max_obs_age_ms > 0:
+            raise ValueError(f"max_obs_age_ms must be > 0, got {max_obs_age_ms}")
         self.session, self.keys, self.timeout, self.retries = session, keys, float(timeout), int(retries)
         self.busy_poll = bool(busy_poll)
+        self.max_obs_age_ms = max_obs_age_ms
         self._owns = owns_session
         self._metas = dict(metas)
         self.meta: Meta = next(iter(metas.values()))
@@ -77,7 +80,7 @@ class PolicyClient:
         self._live: set[str] = set()
         self._queriers: dict[str, zenoh.Querier] = {}
         self._current: str | None = pin_replica
-        self.counters = {"requests": 0, "retries": 0, "failovers": 0, "timeouts": 0}
+        self.counters = {"requests": 0, "retries": 0, "failovers": 0, "timeouts": 0, "stale": 0}
         self._alive_sub = session.liveliness().declare_subscriber(keys.alive_any, self._on_alive, history=True)
         with self._lock:  # history=True delivers the present tokens; give them a moment
             self._lock.wait_for(lambda: bool(self._live), timeout=min(1.0, self.timeout))
@@ -86,7 +89,8 @@ class PolicyClient:
     @classmethod
     def connect(cls, key: str | None = None, *, settings: TransportSettings | None = None,
                 session: zenoh.Session | None = None, prefix: str = "kf", timeout: float = 1.0, retries: int = 1,
-                connect_timeout: float = 10.0, busy_poll: bool = False) -> "PolicyClient":
+                connect_timeout: float = 10.0, busy_poll: bool = False,
+                max_obs_age_ms: float | None = None) -> "PolicyClient":
         """Open (or reuse) a session and handshake with the policy at ``key``.
 
         key: '<prefix>/<policy>', '<prefix>/<policy>/act/<replica>' (pins one replica) or None
@@ -112,7 +116,7 @@ class PolicyClient:
             keys = keys or PolicyKeys(policy=name, prefix=prefix)
             log.info("connected to %s, replicas %s", keys.base, sorted(metas))
             return cls(session, keys, metas, timeout=timeout, retries=retries, pin_replica=pin, owns_session=owns,
-                       busy_poll=busy_poll)
+                       busy_poll=busy_poll, max_obs_age_ms=max_obs_age_ms)
         except BaseException:
             if owns:
                 session.close()
@@ -213,20 +217,27 @@ class PolicyClient:
     # ------------------------------------------------------------------ act
     def act(self, obs: Mapping[str, np.ndarray], *, episode: int | str | None = None, step: int = 0,
             nfe: int | None = None, seed: int | None = None, recording: str | None = None,
-            rec_step: int | None = None) -> Chunk:
+            rec_step: int | None = None, obs_time: float | None = None, prefix: np.ndarray | None = None) -> Chunk:
         """One chunk for stacked observations ``obs[k]: (n_obs_steps, *shape)``.
 
         recording / rec_step: the Rerun recording id the server logs this chunk into, and the
         observation's step on that recording's timeline (default ``step``).
+        obs_time: ``time.monotonic()`` when the observation was taken (default: now). Its age goes with
+        the request (protocol 2), and a chunk that arrives after ``max_obs_age_ms`` is refused here
+        (``stale_obs``) whatever the server said.
+        prefix: (k, action_dim) actions this client will still execute at steps step .. step + k - 1
+        (real-time chunking; a replica of protocol 1 gets no prefix).
 
         Raises PolicyTimeout when no live replica answers within ``timeout`` after ``retries``
-        retries, PolicyError when the server refuses the request (bad_shape, non_finite, ...).
+        retries, PolicyError when the server refuses the request (bad_shape, non_finite, stale_obs, ...).
         """
         with self._lock:
             request_id = next(self._ids)
             self.counters["requests"] += 1
-        payload = self._encode(ActRequest(id=request_id, obs=dict(obs), episode=episode, step=step, nfe=nfe,
-                                          seed=seed, recording=recording, rec_step=rec_step))
+        t_obs = time.monotonic() if obs_time is None else float(obs_time)
+        req = ActRequest(id=request_id, obs=dict(obs), episode=episode, step=step, nfe=nfe, seed=seed,
+                         recording=recording, rec_step=rec_step,
+                         prefix=None if prefix is None else np.asarray(prefix, np.float32))
         avoid: set[str] = set()
         failovers = 0
         last = "no live replica"
@@ -239,12 +250,25 @@ class PolicyClient:
             if attempt:
                 with self._lock:
                     self.counters["retries"] += 1
+            req.v = self._metas[replica].act_version() if replica in self._metas else self.meta.act_version()
+            req.obs_age_ms = (time.monotonic() - t_obs) * 1e3 if req.v >= 2 else None
+            payload = self._encode(req)
             t0 = time.perf_counter()
             result, zenoh_error = self._ask(replica, payload)
             rtt = (time.perf_counter() - t0) * 1e3
             if zenoh_error is not None:
                 last = f"replica {replica}: {zenoh_error}"
             if isinstance(result, ActReply):
+                age = (time.monotonic() - t_obs) * 1e3
+                if self.max_obs_age_ms is not None and age > self.max_obs_age_ms:
+                    with self._lock:
+                        self.counters["stale"] += 1
+                    raise PolicyError(STALE_OBS, f"the chunk for step {step} arrived {age:.1f} ms after its observation "
+                                                 f"was taken, over max_obs_age_ms {self.max_obs_age_ms:g}; not executed",
+                                      result.replica)
+                if result.v >= 2 and (result.episode != episode or result.step != step):
+                    raise PolicyError("internal", f"reply for episode {result.episode!r} step {result.step} arrived for "
+                                                  f"episode {episode!r} step {step}", result.replica)
                 return self._chunk(result, request_id, step, rtt, attempt + 1, failovers)
             if isinstance(result, ErrorReply):
                 if result.code != OVERLOADED:

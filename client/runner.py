@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -98,6 +99,8 @@ class RunSummary:
     """mean first step at which the criterion held, over the episodes where it did"""
     late_steps: int = 0
     dropped_steps: int = 0
+    realtime: dict | None = None
+    """with --realtime: the control rate, steps that overran their period, the lead the requests left with"""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -147,19 +150,79 @@ def _save_gif(frames: list[np.ndarray], path: Path, fps: int = 20) -> str | None
     return str(path)
 
 
+def control_period(env, control_hz: float | None = None) -> float:
+    """Seconds per control step: 1 / ``control_hz`` when given, else the env's own ``dt`` (MuJoCo's
+    timestep times its frame skip; the koopmanflow envs and Gymnasium's MuJoCo envs have one)."""
+    if control_hz is not None:
+        if not control_hz > 0:
+            raise ValueError(f"--control-hz must be > 0, got {control_hz}")
+        return 1.0 / float(control_hz)
+    e = env
+    while e is not None:
+        dt = getattr(e, "dt", None)
+        if isinstance(dt, (int, float)) and dt > 0:
+            return float(dt)
+        e = getattr(e, "env", None)
+    raise ValueError(f"{type(env).__name__} has no control period (dt): give --control-hz")
+
+
+class RealtimeClock:
+    """The client's control clock: step k is due at t0 + k * period. ``remaining()`` is what is left of
+    the current step's period (what the executor may wait for a chunk); ``tick()`` sleeps to the next
+    step, or counts an overrun when the step took longer than its period (the clock then re-anchors, so
+    one slow step does not make the next ones rush)."""
+
+    def __init__(self, period: float):
+        self.period, self.overruns = float(period), 0
+        self.start()
+
+    def start(self) -> None:
+        self._next = time.monotonic() + self.period
+
+    def remaining(self) -> float:
+        return max(0.0, self._next - time.monotonic())
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            time.sleep(self._next - now)
+            self._next += self.period
+        else:
+            self.overruns += 1
+            self._next = now + self.period
+
+
+def delay_lead(rtt_ms: list[float], period: float, window: int = 20, skip: int = 1) -> int:
+    """Steps a request must leave ahead of its chunk's first use: ceil(p90 of the recent round trips /
+    period), over the last ``window`` round trips after the first ``skip`` (the warm-up: the first call
+    of a session compiles and allocates, and is not the delay the arm will see)."""
+    xs = [x for x in rtt_ms[skip:] if x == x][-window:]
+    if not xs:
+        return 0
+    return int(math.ceil(float(np.percentile(xs, 90)) / (period * 1e3)))
+
+
 def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, max_steps: int | None = None,
                  prefetch: int = 0, timeout: float = 1.0, nfe: int | None = None, stop_on_success: bool = False,
                  video_dir: str | Path | None = None, env_id: str = "", progress: bool = False,
                  recording: str | None = None, telemetry=None, delay_steps: int = 0,
-                 blend: str = "replace") -> RunSummary:
+                 blend: str = "replace", realtime: bool = False, control_hz: float | None = None) -> RunSummary:
     """Run ``episodes`` episodes (seeds seed, seed+1, ...) and summarise them.
 
     telemetry: an optional ClientTelemetry (client/telemetry.py) that logs every step to Rerun.
     delay_steps, blend: the executor's (client/executor.py).
+    realtime: the env steps at a fixed rate on the client's clock (``control_hz``, default the env's own
+    dt) whether or not a chunk has arrived; each request leaves early enough for the measured delay
+    (``delay_lead``), and a late chunk is aligned by step index. The first chunk of an episode is
+    waited for (the arm starts from rest), and the clock starts when it is there.
     """
+    if realtime and delay_steps:
+        raise ValueError("--realtime and --delay-steps exclude each other: the delay is either measured on the "
+                         "wall clock or fixed in steps")
+    period = control_period(env, control_hz) if realtime else None
     penv = env if isinstance(env, PolicyEnv) else PolicyEnv(env, source, prefetch=prefetch, timeout=timeout, nfe=nfe,
                                                             recording=recording, telemetry=telemetry,
-                                                            delay_steps=delay_steps, blend=blend)
+                                                            delay_steps=delay_steps, blend=blend, realtime=realtime)
     cap = max_steps or 100_000  # envs truncate themselves at their horizon; this is only a safety net
     ex = penv.executor
     space = penv.action_space
@@ -167,6 +230,7 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
     scale = np.where(np.isfinite(rng) & (rng > 0), rng, 1.0)
     results: list[EpisodeResult] = []
     seam_parts: list[dict] = []
+    overruns, leads = 0, []
     t_run = time.perf_counter()
     bar = None
     if progress:
@@ -184,8 +248,16 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         first = 0 if success else None
         digest = hashlib.sha1()
         acts, seams, held = [], [], []
+        clock = None
         while steps < cap:
-            obs, r, terminated, truncated, info = penv.step()
+            if realtime:
+                ex.set_lead(max(prefetch, delay_lead(ex.stats.rtt_ms, period)))
+                if clock is None and steps > 0:
+                    clock = RealtimeClock(period)  # the first chunk is in: the arm moves from here on
+            obs, r, terminated, truncated, info = penv.step(wait=clock.remaining() if clock is not None else None)
+            if clock is not None:
+                clock.tick()
+                leads.append(ex.lead)
             pol = info["policy"]
             digest.update(np.asarray(pol["action"], np.float32).tobytes())
             acts.append(np.asarray(pol["action"], np.float32))
@@ -201,6 +273,8 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
                 frames.append(penv.render())
             if terminated or truncated or (success and stop_on_success):
                 break
+        if clock is not None:
+            overruns += clock.overruns
         video = None
         if video_dir and frames and frames[0] is not None:
             video = _save_gif(frames, Path(video_dir) / f"{env_id or 'env'}_ep{i:03d}_seed{seed + i}.gif")
@@ -230,5 +304,8 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         mean_time_to_success=(float(np.mean([r.first_success_step for r in results if r.first_success_step is not None]))
                               if any(r.first_success_step is not None for r in results) else None),
         late_steps=s.late_steps, dropped_steps=s.dropped_steps,
+        realtime={"control_hz": 1.0 / period, "overruns": overruns,
+                  "mean_lead_steps": float(np.mean(leads)) if leads else 0.0,
+                  "max_lead_steps": int(max(leads)) if leads else 0} if realtime else None,
     )
 

@@ -172,6 +172,11 @@ class AdroitEnv(CameraSimEnv, gymnasium.Env):
         terminated, truncated = self._end_of_step(success)
         return self._obs(), float(reward), terminated, truncated, info
 
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per env step (the Adroit env's timestep x frame skip: 10 ms)."""
+        return float(self.sim.dt)
+
     def _sim_model_data(self):
         return self.sim.model, self.sim.data
 

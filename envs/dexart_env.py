@@ -337,6 +337,11 @@ class DexArtEnv(gym.Env):
         }
 
     # ---------------------------------------------------------------- rendering, teardown
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per env step (timestep x FRAME_SKIP: 10 ms, 100 Hz)."""
+        return float(self._inst.model.opt.timestep) * FRAME_SKIP if self._inst is not None else 0.002 * FRAME_SKIP
+
     def render(self):
         if self.render_mode != "rgb_array":
             return None

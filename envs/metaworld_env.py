@@ -264,6 +264,11 @@ class MetaWorldEnv(CameraSimEnv, gymnasium.Env):
         terminated, truncated = self._end_of_step(success)
         return self._obs(), float(reward), terminated, truncated, info
 
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per env step (MetaWorld's timestep x frame skip: 12.5 ms)."""
+        return float(self._mw.dt)
+
     def _sim_model_data(self):
         return self._mw.model, self._mw.data
 

@@ -17,9 +17,10 @@ INTERNAL = "internal"  # the server failed on a valid request (a bug); the messa
 NON_FINITE_OUTPUT = "non_finite_output"  # the policy's chunk for this observation holds NaN or inf: never sent as ok
 UNAUTHORIZED = "unauthorized"  # an admin request without the server's admin token
 RELOAD_FAILED = "reload_failed"  # the new checkpoint could not be loaded or has another spec; the old one serves on
+STALE_OBS = "stale_obs"  # the observation would be older than max_obs_age when its chunk went out: no actions sent
 
 ERROR_CODES = (BAD_REQUEST, BAD_SHAPE, NON_FINITE, TOO_LARGE, VERSION, OVERLOADED, INTERNAL, NON_FINITE_OUTPUT,
-               UNAUTHORIZED, RELOAD_FAILED)
+               UNAUTHORIZED, RELOAD_FAILED, STALE_OBS)
 
 
 class ProtocolError(Exception):

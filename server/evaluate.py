@@ -109,7 +109,7 @@ def _start_server(ckpt: Path, nfe: int | None, threads: int, timeout: float = 12
 def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: int | None = None,
              instances: str | None = None, seed: int = DEFAULT_SEED, video: str | None = None, serve: bool = False,
              threads: int = 1, max_steps: int | None = None, progress: bool = True, delay_steps: int = 0,
-             blend: str = "replace") -> dict[str, Any]:
+             blend: str = "replace", realtime: bool = False, control_hz: float | None = None) -> dict[str, Any]:
     """Run the episodes and return the result record (what ``--json`` writes)."""
     from koopmanflow.client.runner import make_env, run_episodes
 
@@ -147,7 +147,8 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
         try:
             summary = run_episodes(env, source, episodes=episodes, seed=seed, nfe=nfe, video_dir=video,
                                    env_id=env_id, progress=progress, max_steps=max_steps,
-                                   timeout=5.0 if serve else 60.0, delay_steps=delay_steps, blend=blend)
+                                   timeout=5.0 if serve else 60.0, delay_steps=delay_steps, blend=blend,
+                                   realtime=realtime, control_hz=control_hz)
         finally:
             if serve:
                 source.close()
@@ -175,7 +176,8 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
         "mean_length": summary.mean_length, "max_steps": max_steps,
         "latency_ms": summary.latency_ms, "holds": summary.holds, "clipped": summary.clipped,
         "failures": summary.failures, "wall_s": round(time.perf_counter() - t0, 2),
-        "execution": {"timing": "delay-steps" if delay_steps else "frozen", "delay_steps": delay_steps,
+        "execution": {"timing": "realtime" if realtime else "delay-steps" if delay_steps else "frozen",
+                      "delay_steps": delay_steps, "realtime": summary.realtime,
                       "blend": blend, "n_action_steps": md.n_action_steps, "seam_ratio": summary.seam_ratio,
                       "max_jump": summary.max_jump, "mean_time_to_success": summary.mean_time_to_success,
                       "late_steps": summary.late_steps, "dropped_steps": summary.dropped_steps},
@@ -231,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         r = evaluate(a.ckpt, a.env, episodes=a.episodes, nfe=a.nfe, instances=a.instances, seed=a.seed,
                      video=a.video, serve=a.serve, threads=a.threads, max_steps=a.max_steps,
-                     progress=not a.no_progress, delay_steps=a.delay_steps, blend=a.blend)
+                     progress=not a.no_progress, delay_steps=a.delay_steps, blend=a.blend,
+                     realtime=a.realtime, control_hz=a.control_hz)
     except (ValueError, RuntimeError, KeyError) as e:
         print(f"kf-eval: error: {e}", file=sys.stderr)
         return 2

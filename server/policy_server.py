@@ -13,6 +13,7 @@ import hmac
 import logging
 import os
 import queue
+import random
 import threading
 import time
 import traceback
@@ -24,10 +25,12 @@ import numpy as np
 import zenoh
 
 import koopmanflow
-from koopmanflow.protocol import (BAD_REQUEST, INTERNAL, NON_FINITE_OUTPUT, OVERLOADED, RELOAD_FAILED, TOO_LARGE,
+from koopmanflow.protocol import (BAD_REQUEST, BAD_SHAPE, INTERNAL, NON_FINITE_OUTPUT, OVERLOADED, RELOAD_FAILED, STALE_OBS,
+                                  TOO_LARGE,
                                   UNAUTHORIZED, ActReply, ErrorReply, Limits, Meta, Policy, PolicyKeys, PolicyMetadata,
                                   ProtocolError, ReloadReply, ReloadRequest, decode_request, encode, encode_stats,
                                   new_replica_id, unpackb)
+from koopmanflow.protocol.messages import BASE_VERSION
 from koopmanflow.protocol.policy import request_limit
 
 from .stats import ServerStats
@@ -69,6 +72,13 @@ class ServerConfig:
     limits: Limits | None = None
     busy_poll: bool = False
     admin_token: str | None = None
+    max_obs_age_ms: float | None = None
+    """refuse (``stale_obs``) a request whose observation would be older than this when its chunk goes
+    out: the request's own ``obs_age_ms`` (protocol 2) plus the time it spent here. A request that gives
+    no age (protocol 1) is served as before."""
+    inject_delay_ms: tuple[float, float] | None = None
+    """a test aid, never for a real robot: (mean, jitter) ms added to every batch's inference (uniform in
+    mean +- jitter), to measure a client under a slow policy (kf-serve --inject-delay-ms MEAN[:JITTER])."""
 
     def __post_init__(self):
         if self.max_batch < 1:
@@ -77,6 +87,24 @@ class ServerConfig:
             raise ValueError(f"max_queue ({self.max_queue}) must be >= max_batch ({self.max_batch})")
         if self.max_queue_bytes < 1:
             raise ValueError(f"max_queue_bytes must be >= 1, got {self.max_queue_bytes}")
+        if self.max_obs_age_ms is not None and not self.max_obs_age_ms > 0:
+            raise ValueError(f"max_obs_age_ms must be > 0 (milliseconds), got {self.max_obs_age_ms}")
+        if self.inject_delay_ms is not None:
+            mean, jitter = self.inject_delay_ms
+            if not 0 <= jitter <= mean:
+                raise ValueError(f"inject_delay_ms must be MEAN[:JITTER] with 0 <= JITTER <= MEAN, got {mean}:{jitter}")
+
+
+def parse_delay(text: str) -> tuple[float, float]:
+    """'MEAN[:JITTER]' in ms -> (mean, jitter) (kf-serve --inject-delay-ms)."""
+    mean, _, jitter = text.partition(":")
+    try:
+        out = (float(mean), float(jitter or 0))
+    except ValueError:
+        raise ValueError(f"--inject-delay-ms takes MEAN[:JITTER] in milliseconds, e.g. 50 or 50:10, got {text!r}") from None
+    if not 0 <= out[1] <= out[0]:
+        raise ValueError(f"--inject-delay-ms takes MEAN[:JITTER] with 0 <= JITTER <= MEAN, got {text!r}")
+    return out
 
 
 class PolicyServer:
@@ -113,6 +141,7 @@ class PolicyServer:
         self._lock = threading.Lock()
         self._queued_bytes = 0
         self._bytes_lock = threading.Lock()
+        self._delay_rng = random.Random(0)  # inject_delay_ms draws
 
     def _set_meta(self, mp: PolicyMetadata) -> None:
         self.meta = Meta(
@@ -335,6 +364,10 @@ class PolicyServer:
             try:
                 req = decode_request(raw, limits)
                 obs = validate_obs(req, meta)
+                if req.prefix is not None and (req.prefix.shape[1] != meta.action_dim
+                                               or req.prefix.shape[0] >= meta.horizon):
+                    raise ProtocolError(BAD_SHAPE, f"field 'prefix' has shape {req.prefix.shape}; expected (k, "
+                                                   f"{meta.action_dim}) with k < horizon {meta.horizon}", req.id)
             except ProtocolError as e:
                 self._refuse(q, e.code, e.message, e.request_id)
                 continue
@@ -342,6 +375,9 @@ class PolicyServer:
                 log.debug("request failed to decode:\n%s", traceback.format_exc())
                 self._refuse(q, BAD_REQUEST, f"the request could not be read ({type(e).__name__}: {e}); "
                                              "see docs/protocol.md for the act request's fields")
+                continue
+            if self._too_old(req, t_arr):
+                self._refuse(q, STALE_OBS, self._stale_message(req, t_arr), req.id, req.v)
                 continue
             groups[req.nfe or meta.default_nfe].append((q, t_arr, req, obs))
         for nfe, items in groups.items():
@@ -357,6 +393,9 @@ class PolicyServer:
                 stacked = {k: np.stack([it[3][k] for it in items]) for k in meta.obs_spec}
             t0 = time.perf_counter()
             out = policy.infer(stacked, nfe=nfe, seeds=[it[2].seed for it in items])
+            if self.config.inject_delay_ms is not None:  # the test aid: a slower policy
+                mean, jitter = self.config.inject_delay_ms
+                time.sleep(max(0.0, self._delay_rng.uniform(mean - jitter, mean + jitter)) / 1e3)
             t1 = time.perf_counter()
             actions = np.asarray(out["actions"], dtype=np.float32)
             e_inv = np.asarray(out["energy_inv"], dtype=np.float32)
@@ -368,7 +407,7 @@ class PolicyServer:
         except Exception as e:
             log.error("policy.infer failed (batch of %d, nfe %d):\n%s", n, nfe, traceback.format_exc())
             for q, _, req, _ in items:
-                self._refuse(q, INTERNAL, f"inference failed: {type(e).__name__}: {e}", req.id)
+                self._refuse(q, INTERNAL, f"inference failed: {type(e).__name__}: {e}", req.id, req.v)
             return
         infer_ms = (t1 - t0) * 1e3
         self.stats.batch(n, infer_ms)
@@ -378,13 +417,18 @@ class PolicyServer:
             if not finite[i]:  # e.g. finite but extreme observations far outside the training data
                 self._refuse(q, NON_FINITE_OUTPUT, "the policy's chunk for this observation holds NaN or inf (is the "
                                                    "observation far outside what the policy was trained on?); no "
-                                                   "actions are sent", req.id)
+                                                   "actions are sent", req.id, req.v)
+                continue
+            if self._too_old(req, t_arr):  # aged while it was computed: never sent as ok
+                self._refuse(q, STALE_OBS, self._stale_message(req, t_arr), req.id, req.v)
                 continue
             queue_ms = (t_start - t_arr) * 1e3
             total_ms = (time.perf_counter() - t_arr) * 1e3
             rep = ActReply(id=req.id, actions=actions[i], energy_inv=e_inv[i], energy_var=e_var[i],
                            queue_ms=queue_ms, infer_ms=infer_ms, total_ms=total_ms, replica=self.replica,
-                           batch=n, nfe=nfe, checkpoint=ckpt)
+                           batch=n, nfe=nfe, checkpoint=ckpt, episode=req.episode, step=req.step,
+                           obs_age_ms=None if req.obs_age_ms is None else req.obs_age_ms + total_ms,
+                           prefix_used=False, v=req.v)
             try:
                 q.reply(self._act_key, encode(rep))
                 self.stats.replied(queue_ms, total_ms)
@@ -398,10 +442,22 @@ class PolicyServer:
                 self.telemetry.chunk(req.recording, self.replica, req.step if req.rec_step is None else req.rec_step,
                                      e_inv[i], e_var[i], nfe, n, queue_ms, infer_ms, total_ms)
 
-    def _refuse(self, q: zenoh.Query, code: str, message: str, request_id=None) -> None:
+    def _too_old(self, req, t_arr: float) -> bool:
+        limit = self.config.max_obs_age_ms
+        return (limit is not None and req.obs_age_ms is not None
+                and req.obs_age_ms + (time.perf_counter() - t_arr) * 1e3 > limit)
+
+    def _stale_message(self, req, t_arr: float) -> str:
+        age = req.obs_age_ms + (time.perf_counter() - t_arr) * 1e3
+        return (f"the observation of step {req.step} is {age:.1f} ms old (sent {req.obs_age_ms:.1f} ms after it was "
+                f"taken, then {age - req.obs_age_ms:.1f} ms here); this replica serves observations up to "
+                f"{self.config.max_obs_age_ms:g} ms old (kf-serve --max-obs-age-ms): send a fresh one")
+
+    def _refuse(self, q: zenoh.Query, code: str, message: str, request_id=None, version: int | None = None) -> None:
         self.stats.error(code)
         try:
-            q.reply_err(encode(ErrorReply(code=code, message=message, id=request_id, replica=self.replica)))
+            q.reply_err(encode(ErrorReply(code=code, message=message, id=request_id, replica=self.replica,
+                                          v=version or BASE_VERSION)))
         except Exception as e:
             log.debug("error reply failed: %s", e)
         finally:

@@ -58,6 +58,8 @@ class ServeArgs:
     max_queue_bytes: int = 64 * 1024 * 1024
     shared_memory: bool = False
     admin_token: str | None = None  # enables reload requests on <prefix>/<policy>/admin/<replica>
+    max_obs_age_ms: float | None = None  # refuse (stale_obs) observations older than this (ServerConfig)
+    inject_delay_ms: str | None = None  # test aid: 'MEAN[:JITTER]' ms added to every inference (ServerConfig)
     openpi_port: int | None = None  # None: no openpi websocket endpoint (server/openpi_ws.py); 0: a free port
     openpi_host: str = "127.0.0.1"
     openpi_api_key: str | None = None  # required from openpi clients (Authorization: Api-Key <key>) when set
@@ -81,10 +83,11 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None, reload: threadi
     from koopmanflow.protocol.policy import request_limit
 
     from .local_policy import LocalPolicy
-    from .policy_server import PolicyServer, ServerConfig
+    from .policy_server import PolicyServer, ServerConfig, parse_delay
 
     settings = args.transport()  # validate flags before the (slow) model load
     rerun = parse_rerun_mode(args.rerun)
+    inject = parse_delay(args.inject_delay_ms) if args.inject_delay_ms else None
     policy = LocalPolicy.load(args.ckpt, device=args.device, nfe=args.nfe, name=args.name, threads=args.threads)
     policy.warmup()
     limit = args.max_message_bytes or request_limit(policy.metadata)
@@ -116,7 +119,9 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None, reload: threadi
                                                             max_queue=args.max_queue, busy_poll=args.busy_poll,
                                                             max_queue_bytes=args.max_queue_bytes,
                                                             limits=Limits(max_message_bytes=limit),
-                                                            admin_token=args.admin_token),
+                                                            admin_token=args.admin_token,
+                                                            max_obs_age_ms=args.max_obs_age_ms,
+                                                            inject_delay_ms=inject),
                               telemetry=telemetry, loader=loader)
 
         def on_hup() -> None:  # SIGHUP: the --ckpt path again (the file may have been replaced)
@@ -195,6 +200,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--busy-poll", action="store_true",
                     help="the worker polls for requests instead of sleeping on its queue: lower latency, one core "
                          "kept busy even when idle (pair with kf-client --busy-poll; for servers with cores to spare)")
+    ap.add_argument("--max-obs-age-ms", type=float, default=None, metavar="MS",
+                    help="refuse, with error code stale_obs, a request whose observation would be older than this "
+                         "when its chunk goes out (its sent age plus the time here; protocol-1 clients send no age "
+                         "and are served as before). Default: no limit")
+    ap.add_argument("--inject-delay-ms", default=None, metavar="MEAN[:JITTER]",
+                    help="TEST AID, never on a robot: add MEAN +- JITTER ms (uniform) to every inference, to measure "
+                         "a client's real-time execution against a slow policy (docs/deploy.md)")
     ap.add_argument("--replica", default=None, help="replica id (default: random)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--rerun", default="off", metavar="MODE",
@@ -222,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
                      threads=a.threads, rerun=a.rerun, rerun_web_port=a.rerun_web_port,
                      max_message_bytes=a.max_message_bytes, max_queue_bytes=a.max_queue_bytes,
                      shared_memory=a.shared_memory, admin_token=a.admin_token, openpi_port=a.openpi_port,
-                     openpi_host=a.openpi_host, openpi_api_key=a.openpi_api_key)
+                     openpi_host=a.openpi_host, openpi_api_key=a.openpi_api_key,
+                     max_obs_age_ms=a.max_obs_age_ms, inject_delay_ms=a.inject_delay_ms)
     stop, hup = threading.Event(), threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

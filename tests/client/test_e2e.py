@@ -62,3 +62,24 @@ def test_kf_serve_with_a_missing_checkpoint_says_so(procs, tmp_path):
     server = procs("kf-serve", "--ckpt", tmp_path / "nope", "--listen", endpoint())
     assert server.wait(120) == 2
     assert "kf-serve: error" in server.output and "nope" in server.output
+
+
+def test_realtime_against_a_slow_kf_serve_keeps_stepping_and_asks_ahead(procs, tiny_ckpt, tmp_path):
+    """--realtime at 25 Hz (40 ms a step) against kf-serve with 60 ms of injected inference delay: the
+    env keeps its rate, the requests leave two steps or more ahead, and the chunks join without holds
+    once the delay is measured."""
+    ep = endpoint()
+    server = procs("kf-serve", "--ckpt", tiny_ckpt(ENV_ID), "--listen", ep, "--inject-delay-ms", "60:5")
+    server.wait_for("kf-serve: serving")
+    steps = 60
+    client = procs("kf-client", "--env", ENV_ID, "--episodes", "1", "--max-steps", steps, "--connect", ep,
+                   "--json", tmp_path / "rt.json", "--no-progress", "--realtime", "--control-hz", "25",
+                   "--blend", "weighted_average", "--max-obs-age-ms", "1000")
+    assert client.wait(180) == 0, client.output
+    s = json.loads((tmp_path / "rt.json").read_text())
+    rt = s["realtime"]
+    assert rt["control_hz"] == 25 and rt["max_lead_steps"] >= 2  # 60+ ms at 40 ms a step: 2 steps ahead
+    assert s["episode_lengths"] == [steps] and s["failures"] == 0
+    assert s["holds"] <= 4  # only while the first delays are being measured
+    assert s["per_episode"][0]["wall_s"] >= (steps - 1) / 25 * 0.9  # the env kept the clock's rate
+    assert s["seam_ratio"] is not None and s["latency_ms"]["p50"] >= 60
