@@ -24,7 +24,11 @@ Joins (``blend``), on the steps both the queue and a new chunk cover:
 - ``weighted_average`` (0.3 old + 0.7 new), ``average`` (0.5 / 0.5), ``conservative`` (0.7 old +
   0.3 new): LeRobot's aggregate functions of async inference, folded chunk after chunk;
 - ``temporal_ensemble``: ACT's temporal ensembling, every chunk's prediction for the step averaged
-  with weights exp(-m i), i = 0 the oldest, m = 0.01.
+  with weights exp(-m i), i = 0 the oldest, m = 0.01;
+- ``rtc``: real-time chunking for a policy trained for it (``model.rtc_max_delay``, training-time RTC):
+  every request carries the committed prefix, the queued actions for the lead's steps, which the
+  policy continues; the new chunk then replaces the queue from its first usable step. A policy that
+  takes no prefix makes this ``replace``.
 A *seam* is the step at which a chunk's first action is executed; the runner measures the jumps
 there against those inside chunks.
 
@@ -50,7 +54,7 @@ from .chunk import Chunk, ChunkSource
 
 log = logging.getLogger("koopmanflow.client")
 
-BLENDS: tuple[str, ...] = ("replace", "weighted_average", "average", "conservative", "temporal_ensemble")
+BLENDS: tuple[str, ...] = ("replace", "weighted_average", "average", "conservative", "temporal_ensemble", "rtc")
 AGGREGATE_WEIGHTS = {"weighted_average": (0.3, 0.7), "average": (0.5, 0.5), "conservative": (0.7, 0.3)}
 """(weight of the queued action, weight of the new chunk's) for LeRobot's aggregate functions."""
 TEMPORAL_ENSEMBLE_M = 0.01
@@ -194,8 +198,11 @@ class ChunkExecutor:
             usable, self._next_ask = step + self.lead, step + self.stride
         else:  # nothing to run: used at once; the next one is asked so that this one runs n_action_steps
             usable, self._next_ask = step, step + max(1, self.n_action_steps - self.lead)
+        kw = {}
+        if self.blend == "rtc" and usable > step:  # the steps the old chunk still runs before this one is used
+            kw["prefix"] = self.committed(step, usable - step)
         fut = self._pool.submit(self.source.act, snapshot, episode=self.episode, step=step, nfe=self.nfe,
-                                seed=self.seed, recording=self.recording)
+                                seed=self.seed, recording=self.recording, **kw)
         self._inflight.append(_Request(fut, step, usable, self.generation))
 
     def _collect(self, step: int, wait: float) -> None:
@@ -258,7 +265,7 @@ class ChunkExecutor:
                 tot, wsum = tot + w * new, wsum + w
                 self._te[s] = (tot, wsum, n + 1)
                 self._queue[s] = (tot / wsum).astype(np.float32)
-            elif old is None or self.blend == "replace":
+            elif old is None or self.blend in ("replace", "rtc"):
                 self._queue[s] = new
             else:
                 w_old, w_new = AGGREGATE_WEIGHTS[self.blend]
@@ -273,7 +280,8 @@ def add_execution_args(ap) -> None:
     ap.add_argument("--blend", choices=BLENDS, default="replace",
                     help="how a new chunk joins the queued actions on the steps both cover: replace (default), "
                          "LeRobot's weighted_average (0.3 old / 0.7 new), average, conservative (0.7 / 0.3), or "
-                         "ACT's temporal_ensemble (weights exp(-0.01 i))")
+                         "ACT's temporal_ensemble (weights exp(-0.01 i)), or rtc (the request carries the committed "
+                         "actions, which a policy trained with model.rtc_max_delay continues)")
     ap.add_argument("--realtime", action="store_true",
                     help="the env steps at a fixed rate on this machine's clock whether or not a chunk has arrived "
                          "(the arm keeps moving while the server thinks); requests leave early by the measured delay")

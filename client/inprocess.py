@@ -27,16 +27,21 @@ class InProcessSource:
         return self._meta
 
     def act(self, obs: Mapping[str, np.ndarray], *, episode=None, step: int = 0, nfe: int | None = None,
-            seed: int | None = None, recording: str | None = None, rec_step: int | None = None) -> Chunk:
-        """ChunkSource.act; ``episode``, ``recording`` and ``rec_step`` are for a server's logs and unused here."""
+            seed: int | None = None, recording: str | None = None, rec_step: int | None = None,
+            prefix: np.ndarray | None = None) -> Chunk:
+        """ChunkSource.act; ``episode``, ``recording`` and ``rec_step`` are for a server's logs and unused here.
+        ``prefix``: the committed actions, for a policy that ``accepts_prefix`` (ignored by any other)."""
         # the same checks the server makes, so a bad observation fails here as it would over the wire
         try:
             checked = validate_obs(ActRequest(id=0, obs=dict(obs)), self._meta)
         except ProtocolError as e:
             raise PolicyError.from_protocol(e) from None
         t0 = time.perf_counter()
+        kw = {}
+        if prefix is not None and len(prefix) and getattr(self.policy, "accepts_prefix", False):
+            kw["prefixes"] = [np.asarray(prefix, np.float32)]
         out = self.policy.infer({k: v[None] for k, v in checked.items()}, nfe=nfe or self._meta.default_nfe,
-                                seeds=[seed])
+                                seeds=[seed], **kw)
         ms = (time.perf_counter() - t0) * 1e3
         return Chunk(actions=np.asarray(out["actions"][0], np.float32), energy_inv=np.asarray(out["energy_inv"][0]),
                      energy_var=np.asarray(out["energy_var"][0]), step=step, rtt_ms=ms, infer_ms=ms, total_ms=ms,

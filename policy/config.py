@@ -87,6 +87,11 @@ class ModelConfig:
     """DMD window length; 0 means the paper's max(4, T // 4)."""
     koopman_recon: bool = False
     """add the optional Koopman reconstruction loss (introduction; off by default)."""
+    rtc_max_delay: int = 0
+    """training-time real-time chunking (arXiv 2512.05964; ours for this model): K > 0 trains with a delay
+    d ~ U{0..K} per sample, the chunk's true first d actions given as a prefix at flow time 1 (marked by a
+    learned token embedding) and no loss on them, so that at inference a chunk continues the prefix a
+    client commits (protocol 2 ``prefix``). 0: off, the model takes no prefix."""
 
     def validate(self) -> "ModelConfig":
         if self.method not in METHODS:
@@ -100,6 +105,9 @@ class ModelConfig:
         if self.dmd_rank < 0 or (self.dmd_rank and self.dmd_rank >= self.window - 1):
             raise ConfigError(f"dmd_rank must be 0 (no cut) or 1..{self.window - 2} (below m = tau_w - 1 = "
                               f"{self.window - 1} pairs in a window), got {self.dmd_rank}")
+        if not 0 <= self.rtc_max_delay < self.horizon:
+            raise ConfigError(f"rtc_max_delay must be in [0, horizon={self.horizon}) (a prefix leaves at least one "
+                              f"action to predict), got {self.rtc_max_delay}")
         if not 0 <= self.min_variant_bins <= self.horizon // 2:
             raise ConfigError(f"min_variant_bins must be in [0, {self.horizon // 2}] (horizon {self.horizon} has "
                               f"{self.horizon // 2 + 1} frequency bins and DC stays kept), got {self.min_variant_bins}")

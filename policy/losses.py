@@ -27,6 +27,9 @@ The model is conditioned on dt as its event variable: FM samples get dt = 0, CT 
 The EMA teacher (in v_target, L_decoupled and L_reg) sees dt = 0 by default (``train.teacher_dt =
 "zero"``: the instantaneous flow field, as the paper writes v_ema(X_t', t') without dt); with
 ``train.teacher_dt = "same"`` it sees the student's dt. Every |.|^2 and |.| is a mean over elements.
+Training-time RTC (``model.rtc_max_delay`` = K > 0, arXiv 2512.05964): each sample's first d ~ U{0..K}
+steps hold the true actions at flow time 1 in every point the student and the teacher see, marked by
+the prefix mask, and every term is a mean over the other steps only; at K = 0 the loss is the one above.
 """
 
 from __future__ import annotations
@@ -72,24 +75,50 @@ def ct_target(x_t: torch.Tensor, t: torch.Tensor, x_t2: torch.Tensor, t2: torch.
     return (x_t2 + s(1 - t2) * v_ema_t2 - x_t) / s(1 - t)
 
 
-def masked_mean(x: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
-    """Mean over the elements of the samples where keep (B,) is true (all when keep is None; 0 when none)."""
-    if keep is None:
-        return x.mean()
-    per = x.flatten(1).mean(dim=1)
+def masked_mean(x: torch.Tensor, keep: torch.Tensor | None, w: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean over the elements of the samples where keep (B,) is true (all when keep is None; 0 when none).
+    ``w`` (B, T, 1): per-step weights within each sample (training-time RTC: 0 on the prefix)."""
+    if w is None:
+        per = x.flatten(1).mean(dim=1) if keep is not None else None
+        if keep is None:
+            return x.mean()
+    else:
+        ww = w.expand_as(x)
+        per = (x * ww).flatten(1).sum(dim=1) / ww.flatten(1).sum(dim=1).clamp(min=1)
+        if keep is None:
+            return (x * ww).sum() / ww.sum().clamp(min=1)
     return (per * keep).sum() / keep.sum().clamp(min=1)
 
 
+def mse(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean squared error; with step weights ``w`` (B, T, 1) the weighted mean over the weighted elements."""
+    return F.mse_loss(a, b) if w is None else masked_mean((a - b) ** 2, None, w)
+
+
 def reg_loss(v_inv: torch.Tensor, v_inv_next: torch.Tensor, lambda_temporal: float, lambda_spatial: float,
-             keep: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+             keep: torch.Tensor | None = None, w: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Appendix B: the three L1 terms on v_inv (B, T, A) against the teacher's v_inv at t + dt.
-    keep (B,): the samples the two temporal terms are averaged over (see ``cross_at_end``)."""
-    mu = v_inv.mean(dim=0, keepdim=True).detach()
+    keep (B,): the samples the two temporal terms are averaged over (see ``cross_at_end``); w (B, T, 1):
+    step weights (0 on an RTC prefix; a change between steps counts where both steps do)."""
+    if w is None:
+        mu = v_inv.mean(dim=0, keepdim=True).detach()
+        spatial = F.l1_loss(v_inv, mu.expand_as(v_inv))
+        w_rate = None
+    else:
+        mu = ((v_inv * w).sum(dim=0, keepdim=True) / w.sum(dim=0, keepdim=True).clamp(min=1)).detach()
+        spatial = masked_mean((v_inv - mu).abs(), None, w)
+        w_rate = w[:, 1:] * w[:, :-1]
     return {
-        "temp_diff": lambda_temporal * masked_mean((v_inv - v_inv_next).abs(), keep),
-        "change_rate": lambda_temporal * masked_mean((v_inv.diff(dim=1) - v_inv_next.diff(dim=1)).abs(), keep),
-        "spatial": lambda_spatial * F.l1_loss(v_inv, mu.expand_as(v_inv)),
+        "temp_diff": lambda_temporal * masked_mean((v_inv - v_inv_next).abs(), keep, w),
+        "change_rate": lambda_temporal * masked_mean((v_inv.diff(dim=1) - v_inv_next.diff(dim=1)).abs(), keep, w_rate),
+        "spatial": lambda_spatial * spatial,
     }
+
+
+def rtc_prefix(B: int, T: int, K: int, gen: torch.Generator | None = None, device="cpu") -> torch.Tensor:
+    """Training-time RTC: a delay d ~ U{0..K} per sample; returns the prefix mask (B, T), true at steps < d."""
+    d = torch.randint(0, K + 1, (B,), generator=gen, device=device)
+    return torch.arange(T, device=device).unsqueeze(0) < d.unsqueeze(1)
 
 
 def _take(obs: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]:
@@ -121,18 +150,29 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
     t = torch.cat([t_ct, t_fm])
     dt = torch.cat([dt_ct, torch.zeros_like(t_fm)])
     x_t = interpolate(x0, x1, t)
+    # training-time RTC (model.rtc_max_delay = K > 0): the first d ~ U{0..K} steps of every sample are the
+    # committed prefix, given at flow time 1 (X_t = X_1 there) and marked for the model, with no loss on them
+    pm = w = pm_c = w_c = None
+    if model.cfg.rtc_max_delay > 0:
+        pm = rtc_prefix(B, x1.shape[1], model.cfg.rtc_max_delay, gen, dev)
+        w = (~pm).to(x1.dtype).unsqueeze(-1)
+        pm_c, w_c = pm[:n_ct], w[:n_ct]
+        x_t = torch.where(pm.unsqueeze(-1), x1, x_t)
+
+    def at_prefix(x: torch.Tensor) -> torch.Tensor:  # a CT-part point with the prefix held at X_1
+        return x if pm_c is None else torch.where(pm_c.unsqueeze(-1), x1[:n_ct], x)
 
     want_recon = model.cfg.koopman_recon and model.has_hkffn
     with record_function("kf/encoders"):
         c, tok = model.encode_obs(obs)
     with record_function("kf/student_velocity"):
-        out = model.velocity(x_t, t, dt, c, tok, want_recon=want_recon)
+        out = model.velocity(x_t, t, dt, c, tok, want_recon=want_recon, prefix_mask=pm)
     parts: dict[str, torch.Tensor] = {}
-    parts["fm"] = F.mse_loss(out.v[n_ct:], (x1 - x0)[n_ct:])
+    parts["fm"] = mse(out.v[n_ct:], (x1 - x0)[n_ct:], None if w is None else w[n_ct:])
 
     if n_ct > 0:
         xt_c, x1_c, x0_c = x_t[:n_ct], x1[:n_ct], x0[:n_ct]
-        x_t2 = interpolate(x0_c, x1_c, t2_ct)
+        x_t2 = at_prefix(interpolate(x0_c, x1_c, t2_ct))
         with torch.no_grad(), record_function("kf/teacher"):
             tc, ttok = teacher.encode_obs(_take(obs, slice(0, n_ct)))
             dt_te = dt_ct if cfg.teacher_dt == "same" else torch.zeros_like(dt_ct)
@@ -146,30 +186,32 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
             if cross_used and cfg.cross_step > 0:
                 t3_ct = torch.clamp(t_ct + cfg.cross_step, max=1.0)
                 dt_cr = torch.full_like(dt_ct, cfg.cross_step) if cfg.teacher_dt == "same" else torch.zeros_like(dt_ct)
-                points["cross"] = (interpolate(x0_c, x1_c, t3_ct), t3_ct, dt_cr)
+                points["cross"] = (at_prefix(interpolate(x0_c, x1_c, t3_ct)), t3_ct, dt_cr)
             if cfg.shortcuts and len(points) > 1:  # all of them as one batched call
                 k = len(points)
                 xs, ts, ds = (torch.cat(z) for z in zip(*points.values()))
-                te = dict(zip(points, _split(teacher.velocity(xs, ts, ds, torch.cat([tc] * k), repeat_tokens(ttok, k)), n_ct, k)))
+                te = dict(zip(points, _split(teacher.velocity(xs, ts, ds, torch.cat([tc] * k), repeat_tokens(ttok, k),
+                                                              prefix_mask=None if pm_c is None else torch.cat([pm_c] * k)),
+                                             n_ct, k)))
             else:
-                te = {name: teacher.velocity(x, t_, d, tc, ttok) for name, (x, t_, d) in points.items()}
+                te = {name: teacher.velocity(x, t_, d, tc, ttok, prefix_mask=pm_c) for name, (x, t_, d) in points.items()}
             te2, te1 = te["t2"], te.get("anchor")
             te3, t_cross = (te["cross"], points["cross"][1]) if "cross" in te else (te2, t2_ct)
             target = ct_target(xt_c, t_ct, x_t2, t2_ct, te2.v)
-        parts["ct"] = F.mse_loss(out.v[:n_ct], target)
+        parts["ct"] = mse(out.v[:n_ct], target, w_c)
         if model.has_hkffn:
             v_inv, v_var = out.v_inv[:n_ct], out.v_var[:n_ct]
             # the terms against the teacher's raw velocity at t': at t' = 1 it is E[X_1 - X_0 | X_1] = X_1,
             # not X_1 - X_0 (X_1 holds no trace of X_0), so there they are left out (cross_at_end="skip")
             keep = (t_cross < 1.0).float() if cfg.cross_at_end == "skip" else None
             if cfg.use_decoupled:
-                terms = {"ct_inv": lambda: F.mse_loss(v_inv, te1.v_inv),
-                         "inv_cross": lambda: masked_mean((v_inv - te3.v_inv) ** 2, keep),
-                         "var_flow": lambda: F.mse_loss(v_var, te1.v_var)}
+                terms = {"ct_inv": lambda: mse(v_inv, te1.v_inv, w_c),
+                         "inv_cross": lambda: masked_mean((v_inv - te3.v_inv) ** 2, keep, w_c),
+                         "var_flow": lambda: mse(v_var, te1.v_var, w_c)}
                 for name in cfg.dec_terms:
                     parts[name] = cfg.lambda_dec * terms[name]()
             if cfg.use_reg:
-                parts.update(reg_loss(v_inv, te3.v_inv, cfg.lambda_temporal, cfg.lambda_spatial, keep))
+                parts.update(reg_loss(v_inv, te3.v_inv, cfg.lambda_temporal, cfg.lambda_spatial, keep, w_c))
     if want_recon and out.recon is not None:
         parts["recon"] = cfg.lambda_recon * out.recon
     total = sum(parts.values())

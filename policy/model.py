@@ -35,6 +35,8 @@ class KoopmanFlowNet(nn.Module):
         D, T = cfg.d_model, cfg.horizon
         self.obs_encoder = ObsEncoder(cfg, obs_spec)
         self.action_in = nn.Linear(action_dim, D)
+        if cfg.rtc_max_delay > 0:  # marks the committed prefix's tokens (training-time RTC; zero: a fresh model ignores it)
+            self.prefix_embed = nn.Parameter(torch.zeros(D))
         self.t_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
         self.dt_fourier = GaussianFourier(cfg.fourier_dim, cfg.fourier_scale)
         self.dt_mlp = nn.Sequential(nn.Linear(cfg.fourier_dim, D), nn.SiLU(), nn.Linear(D, D))
@@ -70,13 +72,16 @@ class KoopmanFlowNet(nn.Module):
         return self.obs_encoder(obs)
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, dt: torch.Tensor, c_obs: torch.Tensor,
-                 tokens: torch.Tensor, want_recon: bool = False) -> VelocityOut:
-        """v(X_t, t, dt) for X_t (B, T, A), t and dt (B,)."""
+                 tokens: torch.Tensor, want_recon: bool = False, prefix_mask: torch.Tensor | None = None) -> VelocityOut:
+        """v(X_t, t, dt) for X_t (B, T, A), t and dt (B,). ``prefix_mask`` (B, T), with ``rtc_max_delay``:
+        the steps of X_t that hold the committed prefix (their true actions, at flow time 1)."""
         if self.cfg.method == "fm":
             dt = torch.zeros_like(dt)  # monolithic FM learns the instantaneous velocity only
         D = self.cfg.d_model
         cond = c_obs + self.t_mlp(sinusoidal_embedding(t, D)) + self.dt_mlp(self.dt_fourier(dt))
         x = self.action_in(x_t)
+        if prefix_mask is not None and self.cfg.rtc_max_delay > 0:
+            x = x + prefix_mask.to(x.dtype).unsqueeze(-1) * self.prefix_embed
         for blk in self.blocks:
             x = blk(x, cond, tokens)
         h_in = self.final(x, cond)  # h_in (B, T, D), the HKFFN's input

@@ -37,6 +37,7 @@ class PolicyRuntime:
         self.default_nfe: int = int(config["default_nfe"])
         self.num_params: int = model.num_params()
         self.freq_mask: list[bool] = config.get("frequency_mask") or []
+        self.rtc_max_delay: int = int(model.cfg.rtc_max_delay)
 
     @classmethod
     def load(cls, ckpt_dir: str | Path, device: str = "cpu") -> "PolicyRuntime":
@@ -57,9 +58,33 @@ class PolicyRuntime:
             rows.append(torch.randn(shape, generator=g))
         return torch.stack(rows).to(self.device)
 
+    def _prefix(self, prefixes: Sequence[np.ndarray | None], B: int) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """(prefix (B, T, A) normalised, mask (B, T), used (B,)) from one (k, A) env-unit array or None per
+        row; the first min(k, rtc_max_delay) steps are held (the model was trained with prefixes up to K)."""
+        if len(prefixes) != B:
+            raise ValueError(f"prefixes has {len(prefixes)} entries for a batch of {B}")
+        T, A = self.horizon, self.action_dim
+        pre = torch.zeros((B, T, A), device=self.device)
+        mask = torch.zeros((B, T), dtype=torch.bool, device=self.device)
+        used = np.zeros(B, bool)
+        for i, p in enumerate(prefixes):
+            if p is None or len(p) == 0:
+                continue
+            a = np.asarray(p, np.float32)
+            if a.ndim != 2 or a.shape[1] != A or a.shape[0] >= T:
+                raise ValueError(f"prefix {i} has shape {a.shape}, expected (k, {A}) with k < {T}")
+            k = min(a.shape[0], self.rtc_max_delay)
+            pre[i, :k] = self.normalizer.normalize("action", torch.from_numpy(a[:k]).to(self.device))
+            mask[i, :k] = True
+            used[i] = True
+        return pre, mask, used
+
     @torch.inference_mode()
     def predict(self, obs: dict[str, np.ndarray], nfe: int | None = None,
-                seeds: Sequence[int | None] | None = None) -> dict[str, np.ndarray]:
+                seeds: Sequence[int | None] | None = None,
+                prefixes: Sequence[np.ndarray | None] | None = None) -> dict[str, np.ndarray]:
+        """One chunk per row. ``prefixes``: with ``rtc_max_delay`` > 0, the committed actions per row
+        (env units; see ``_prefix``); ignored by a model trained without them (``prefix_used`` false)."""
         missing = set(self.obs_spec) - set(obs)
         if missing:
             raise ValueError(f"observation lacks {sorted(missing)}; the policy expects {sorted(self.obs_spec)}")
@@ -74,11 +99,15 @@ class PolicyRuntime:
             if a.shape[0] != B:
                 raise ValueError(f"obs[{k!r}] has batch {a.shape[0]}, other keys {B}")
             tens[k] = self.normalizer.normalize(k, torch.from_numpy(np.ascontiguousarray(a)).to(self.device))
-        out = sample(self.model, tens, self._noise(B, seeds), nfe or self.default_nfe)
+        pre = mask = None
+        used = np.zeros(B, bool)
+        if prefixes is not None and self.rtc_max_delay > 0 and any(p is not None for p in prefixes):
+            pre, mask, used = self._prefix(prefixes, B)
+        out = sample(self.model, tens, self._noise(B, seeds), nfe or self.default_nfe, prefix=pre, prefix_mask=mask)
         act = self.normalizer.unnormalize("action", out["actions"])
         return {"actions": act.float().cpu().numpy(),
                 "energy_inv": out["energy_inv"].float().cpu().numpy(),
-                "energy_var": out["energy_var"].float().cpu().numpy()}
+                "energy_var": out["energy_var"].float().cpu().numpy(), "prefix_used": used}
 
     def warmup(self, iters: int = 3) -> None:
         obs = {}

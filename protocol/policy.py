@@ -126,6 +126,10 @@ class Policy(Protocol):
     units and ``energy_inv`` / ``energy_var`` float32 ``(B, T)``. ``nfe`` None means the policy's
     default; ``seeds`` is None or one optional int per batch row (reproducible sampling).
     ``reset()`` forgets any per-episode state (KoopmanFlow has none; a wrapper may).
+
+    Optional: a policy with ``accepts_prefix`` true also takes ``infer(..., prefixes=[...])``, one
+    (k, A) array in env units or None per row (the committed actions of real-time chunking, protocol 2),
+    and returns ``prefix_used`` (B,) bool beside the chunk. The server passes prefixes only to such a policy.
     """
 
     @property

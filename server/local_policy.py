@@ -38,7 +38,7 @@ class LocalPolicy:
             action_low=None if low is None else tuple(float(x) for x in low),
             action_high=None if high is None else tuple(float(x) for x in high),
             extra={"device": str(getattr(rt, "device", "cpu")), "freq_mask": list(getattr(rt, "freq_mask", []) or []),
-                   "freq_masks": masks_of(cfg),
+                   "freq_masks": masks_of(cfg), "rtc_max_delay": int(model_cfg.get("rtc_max_delay", 0) or 0),
                    "model": {k: v for k, v in model_cfg.items() if isinstance(v, (int, float, str, bool))},
                    "checkpoint": checkpoint_id(cfg)},
         )
@@ -65,9 +65,15 @@ class LocalPolicy:
     def warmup(self) -> None:
         self.runtime.warmup()
 
+    @property
+    def accepts_prefix(self) -> bool:
+        """Whether the checkpoint was trained for real-time chunking (``model.rtc_max_delay`` > 0)."""
+        return getattr(self.runtime, "rtc_max_delay", 0) > 0
+
     def infer(self, obs: Mapping[str, np.ndarray], *, nfe: int | None = None,
-              seeds: Sequence[int | None] | None = None) -> Mapping[str, np.ndarray]:
-        return self.runtime.predict(dict(obs), nfe=nfe or self._meta.default_nfe, seeds=seeds)
+              seeds: Sequence[int | None] | None = None,
+              prefixes: Sequence[np.ndarray | None] | None = None) -> Mapping[str, np.ndarray]:
+        return self.runtime.predict(dict(obs), nfe=nfe or self._meta.default_nfe, seeds=seeds, prefixes=prefixes)
 
     def reset(self) -> None:  # KoopmanFlow keeps no per-episode state
         pass

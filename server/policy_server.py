@@ -392,7 +392,14 @@ class PolicyServer:
             else:
                 stacked = {k: np.stack([it[3][k] for it in items]) for k in meta.obs_spec}
             t0 = time.perf_counter()
-            out = policy.infer(stacked, nfe=nfe, seeds=[it[2].seed for it in items])
+            prefixes = [it[2].prefix for it in items]
+            if getattr(policy, "accepts_prefix", False) and any(p is not None for p in prefixes):
+                out = policy.infer(stacked, nfe=nfe, seeds=[it[2].seed for it in items], prefixes=prefixes)
+            else:  # a policy that takes no prefix (or none was sent): the plain call
+                out = policy.infer(stacked, nfe=nfe, seeds=[it[2].seed for it in items])
+            used = np.asarray(out.get("prefix_used", np.zeros(n, bool)), bool).reshape(-1)
+            if used.shape != (n,):
+                used = np.zeros(n, bool)
             if self.config.inject_delay_ms is not None:  # the test aid: a slower policy
                 mean, jitter = self.config.inject_delay_ms
                 time.sleep(max(0.0, self._delay_rng.uniform(mean - jitter, mean + jitter)) / 1e3)
@@ -428,7 +435,7 @@ class PolicyServer:
                            queue_ms=queue_ms, infer_ms=infer_ms, total_ms=total_ms, replica=self.replica,
                            batch=n, nfe=nfe, checkpoint=ckpt, episode=req.episode, step=req.step,
                            obs_age_ms=None if req.obs_age_ms is None else req.obs_age_ms + total_ms,
-                           prefix_used=False, v=req.v)
+                           prefix_used=bool(used[i]), v=req.v)
             try:
                 q.reply(self._act_key, encode(rep))
                 self.stats.replied(queue_ms, total_ms)

@@ -260,3 +260,24 @@ def test_real_time_never_waits_while_the_queue_has_an_action():
     a, held = ex.act(OBS, 6)
     assert float(a[0]) == 6.0 and ex.seam  # the late chunk (asked at 4), aligned: index 2 at step 6
     assert ex.stats.dropped_steps == 2
+
+
+def test_rtc_sends_the_committed_prefix_and_replaces_from_the_first_usable_step():
+    class PrefixSource(SeqSource):
+        def __init__(self):
+            super().__init__()
+            self.prefixes = []
+
+        def act(self, obs, *, step=0, prefix=None, **kw):
+            self.prefixes.append(None if prefix is None else np.array(prefix))
+            return super().act(obs, step=step, **kw)
+
+    src = PrefixSource()
+    ex = ChunkExecutor(src, None, None, delay_steps=2, blend="rtc")
+    acts = [float(ex.act(OBS, t)[0][0]) for t in range(10)]
+    # T = 8, 4 executed, d = 2: asked at 0 (nothing queued: no prefix), then at 2, 6, ...
+    assert src.asked[:3] == [0, 2, 6] and src.prefixes[0] is None
+    # the request at step 2 commits steps 2 and 3 of the first chunk (values 2, 3), used from step 4
+    np.testing.assert_array_equal(src.prefixes[1][:, 0], [2.0, 3.0])
+    np.testing.assert_array_equal(src.prefixes[2][:, 0], [104.0, 105.0])  # chunk 1 (asked at 2) at steps 6, 7
+    assert acts == [0, 1, 2, 3, 102, 103, 104, 105, 202, 203]

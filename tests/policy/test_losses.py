@@ -192,3 +192,111 @@ def test_switches_drop_terms():
     fm = KoopmanFlowNet(pf.model, SPEC, 3)
     _, parts = fused_loss(fm, EMA(fm).model, obs, x1, pf.train)
     assert set(parts) == {"fm"}
+
+
+# ---- training-time real-time chunking (model.rtc_max_delay) ----
+
+def _rtc_pair(K: int = 2, seed: int = 0):
+    p = get_preset("tiny")
+    p.model.rtc_max_delay = K
+    torch.manual_seed(seed)
+    model = KoopmanFlowNet(p.model.validate(), SPEC, 3)
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(0.05 * torch.randn_like(prm))
+    teacher = KoopmanFlowNet(p.model, SPEC, 3)
+    teacher.load_state_dict(model.state_dict())
+    return p, model, teacher.eval()
+
+
+def _batch(B=12, T=4, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return {"agent_pos": torch.randn(B, 2, 5, generator=g)}, torch.randn(B, T, 3, generator=g)
+
+
+def test_rtc_with_no_prefix_is_todays_loss(monkeypatch):
+    import koopmanflow.policy.losses as L
+
+    p, model, teacher = _rtc_pair()
+    base = dataclasses.replace(p.model, rtc_max_delay=0)
+    m0, t0 = KoopmanFlowNet(base, SPEC, 3), KoopmanFlowNet(base, SPEC, 3).eval()
+    state = {k: v for k, v in model.state_dict().items() if k != "prefix_embed"}
+    m0.load_state_dict(state)
+    t0.load_state_dict(state)
+    obs, x1 = _batch()
+    monkeypatch.setattr(L, "rtc_prefix", lambda B, T, K, gen=None, device="cpu": torch.zeros(B, T, dtype=torch.bool))
+    tot, parts = fused_loss(model, teacher, obs, x1, p.train, torch.Generator().manual_seed(5))
+    ref, ref_parts = fused_loss(m0, t0, obs, x1, p.train, torch.Generator().manual_seed(5))
+    assert set(parts) == set(ref_parts) and len(parts) >= 4
+    for k in parts:
+        assert parts[k] == pytest.approx(ref_parts[k], rel=1e-5, abs=1e-7), k
+
+
+def test_rtc_puts_no_loss_on_the_prefix_and_gives_it_at_flow_time_1(monkeypatch):
+    import koopmanflow.policy.losses as L
+
+    p, model, teacher = _rtc_pair()
+    obs, x1 = _batch()
+    d = 2
+    monkeypatch.setattr(L, "rtc_prefix", lambda B, T, K, gen=None, device="cpu":
+                        (torch.arange(T) < d).unsqueeze(0).expand(B, T).clone())
+    seen = []
+    real = KoopmanFlowNet.velocity
+
+    def spy(self, x_t, *a, prefix_mask=None, **kw):
+        seen.append((x_t.detach().clone(), prefix_mask))
+        out = real(self, x_t, *a, prefix_mask=prefix_mask, **kw)
+        if self is model:  # a huge error on the student's prefix steps: it must not reach the loss
+            bump = torch.zeros_like(out.v)
+            bump[:, :d] = 1e3
+            out = type(out)(out.v + bump, None if out.v_inv is None else out.v_inv + bump, out.v_var, out.recon)
+        return out
+
+    monkeypatch.setattr(KoopmanFlowNet, "velocity", spy)
+    tot, parts = fused_loss(model, teacher, obs, x1, p.train, torch.Generator().manual_seed(5))
+    assert math.isfinite(tot.item()) and tot.item() < 100  # the 1e3 on the prefix is not in any term
+    monkeypatch.setattr(KoopmanFlowNet, "velocity", real)
+    clean, _ = fused_loss(model, teacher, obs, x1, p.train, torch.Generator().manual_seed(5))
+    assert tot.item() == pytest.approx(clean.item(), rel=1e-5)
+    # every point the student and the teacher saw holds the true actions on the prefix, marked
+    for x_t, pm in seen:
+        assert pm is not None and pm[:, :d].all() and not pm[:, d:].any()
+        n, n_ct = x_t.shape[0], split_batch(x1.shape[0], p.train.r_ct)
+        rows = x1 if n == x1.shape[0] else x1[:n_ct].repeat(n // n_ct, 1, 1)  # the teacher: the CT part, k points
+        assert torch.equal(x_t[:, :d], rows[:, :d])
+        assert not torch.equal(x_t[:, d:], rows[:, d:])  # the rest is on the flow path
+    assert len(seen) == 2  # the student, and the teacher's points in one batched call
+
+
+def test_rtc_samples_hold_the_prefix_and_a_model_without_rtc_ignores_it(tmp_path):
+    import numpy as np
+
+    from koopmanflow.policy.runtime import PolicyRuntime, make_random_checkpoint
+
+    ck = make_random_checkpoint(tmp_path / "plain", SPEC, 3, config="tiny")
+    rt = PolicyRuntime.load(ck)
+    obs = {"agent_pos": np.zeros((2, 2, 5), np.float32)}
+    pre = [np.array([[0.5, -0.5, 0.25]], np.float32), None]
+    a, b = rt.predict(obs, seeds=[1, 2]), rt.predict(obs, seeds=[1, 2], prefixes=pre)
+    assert np.array_equal(a["actions"], b["actions"]) and not b["prefix_used"].any()
+    p, model, _ = _rtc_pair(K=2)
+    from koopmanflow.policy.checkpoint import save_checkpoint
+    from koopmanflow.policy.normalizer import Normalizer
+
+    norm = Normalizer({"action": {"min": [-1.0] * 3, "max": [1.0] * 3}})
+    ck2 = save_checkpoint(tmp_path / "rtc", model.eval(), norm, SPEC, "rtc", 1)
+    rt2 = PolicyRuntime.load(ck2)
+    three = [np.array([[0.5, -0.5, 0.25], [0.1, 0.2, 0.3], [0.0, 0.0, 0.0]], np.float32), None]
+    out = rt2.predict(obs, seeds=[1, 2], prefixes=three)
+    assert out["prefix_used"].tolist() == [True, False]
+    np.testing.assert_allclose(out["actions"][0, :2], three[0][:2], atol=1e-6)  # K = 2 of the 3 held
+    assert not np.allclose(out["actions"][0, 2], three[0][2])
+    with pytest.raises(ValueError, match="prefix 0 has shape"):
+        rt2.predict(obs, seeds=[1, 2], prefixes=[np.zeros((4, 3), np.float32), None])
+
+
+def test_rtc_max_delay_must_leave_a_step_to_predict():
+    p = get_preset("tiny")
+    p.model.rtc_max_delay = 4
+    with pytest.raises(ConfigError, match="rtc_max_delay"):
+        p.model.validate()

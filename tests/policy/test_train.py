@@ -167,8 +167,9 @@ def test_val_data_trains_on_every_episode_and_validates_on_the_other(data, tmp_p
 
 
 @pytest.mark.parametrize("sets", [["model.dmd_step=forecast"], ["model.dmd_rank=2"],
-                                  ["model.dmd_step=forecast", "model.dmd_rank=1", "model.min_variant_bins=2"]])
-def test_the_predicting_readouts_train_and_serve(data, tmp_path, sets):
+                                  ["model.dmd_step=forecast", "model.dmd_rank=1", "model.min_variant_bins=2"],
+                                  ["model.rtc_max_delay=2"]])
+def test_the_predicting_readouts_and_rtc_train_and_serve(data, tmp_path, sets):
     h = train(data, "tiny", tmp_path / "run", steps=30, progress=False, obs_keys=["agent_pos"],
               overrides=["train.batch_size=16", "train.log_every=10", "train.ckpt_every=100", *sets])
     losses = [r["loss"] for r in h["train"]]

@@ -87,3 +87,35 @@ def test_bad_server_settings_are_clear_errors():
             parse_delay(bad)
     with pytest.raises(ValueError, match="max_obs_age_ms"):
         ServerConfig(max_obs_age_ms=0)
+
+
+def test_a_policy_trained_for_rtc_conditions_on_the_prefix_over_zenoh(serve_dummy, client_session, tmp_path):
+    import torch
+
+    from koopmanflow.policy.checkpoint import save_checkpoint
+    from koopmanflow.policy.config import get_preset
+    from koopmanflow.policy.model import KoopmanFlowNet
+    from koopmanflow.policy.normalizer import Normalizer
+    from koopmanflow.server.local_policy import LocalPolicy
+
+    spec = {"agent_pos": {"shape": [5], "dtype": "float32"}}
+    p = get_preset("tiny")
+    p.model.rtc_max_delay = 2
+    torch.manual_seed(0)
+    model = KoopmanFlowNet(p.model, spec, 3)
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(0.05 * torch.randn_like(prm))
+    ck = save_checkpoint(tmp_path / "rtc", model.eval(), Normalizer({"action": {"min": [-2.0] * 3, "max": [2.0] * 3}}),
+                         spec, "rtc", 1)
+    policy = LocalPolicy.load(ck)
+    assert policy.accepts_prefix and policy.metadata.extra["rtc_max_delay"] == 2
+    server, ep = serve_dummy(policy)
+    s = client_session(ep)
+    obs = {"agent_pos": np.zeros((2, 5), np.float32)}
+    pre = np.array([[0.5, -0.5, 1.0]], np.float32)
+    rep = query(s, server.act_key, encode(ActRequest(id=1, obs=obs, prefix=pre)))
+    assert isinstance(rep, ActReply) and rep.prefix_used is True
+    np.testing.assert_allclose(rep.actions[0], pre[0], atol=1e-5)  # the chunk continues the committed action
+    plain = query(s, server.act_key, encode(ActRequest(id=2, obs=obs)))
+    assert plain.prefix_used is False
