@@ -65,6 +65,7 @@ class EpisodeResult:
     seams: int = 0  # steps that executed a new chunk's first action
     seam_jump: float = 0.0  # mean |delta a| at those steps (action-range units, see seam_stats)
     within_jump: float = 0.0  # mean |delta a| at the other executed steps
+    within_steps: int = 0  # how many steps within_jump averages
     max_jump: float = 0.0  # the largest |delta a| of the episode
 
 
@@ -101,9 +102,14 @@ class RunSummary:
     dropped_steps: int = 0
     realtime: dict | None = None
     """with --realtime: the control rate, steps that overran their period, the lead the requests left with"""
+    rtt_samples: list[float] = field(default_factory=list, repr=False)  # raw round trips (merging; not in to_dict)
+    infer_samples: list[float] = field(default_factory=list, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        d.pop("rtt_samples")
+        d.pop("infer_samples")
+        return d
 
     def to_text(self) -> str:
         lat = self.latency_ms
@@ -284,7 +290,8 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
                                      holds=ex.stats.holds - holds0, wall_s=time.perf_counter() - t0, video=video,
                                      ever_success=ever, actions_sha1=digest.hexdigest(), first_success_step=first,
                                      seams=sj["seam_n"], seam_jump=sj["seam_sum"] / max(1, sj["seam_n"]),
-                                     within_jump=sj["within_sum"] / max(1, sj["within_n"]), max_jump=sj["max_jump"]))
+                                     within_jump=sj["within_sum"] / max(1, sj["within_n"]), max_jump=sj["max_jump"],
+                                     within_steps=sj["within_n"]))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(success=f"{np.mean([r.success for r in results]):.0%}")
@@ -304,8 +311,42 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         mean_time_to_success=(float(np.mean([r.first_success_step for r in results if r.first_success_step is not None]))
                               if any(r.first_success_step is not None for r in results) else None),
         late_steps=s.late_steps, dropped_steps=s.dropped_steps,
-        realtime={"control_hz": 1.0 / period, "overruns": overruns,
-                  "mean_lead_steps": float(np.mean(leads)) if leads else 0.0,
+        realtime={"control_hz": 1.0 / period, "overruns": overruns, "lead_steps_sum": int(sum(leads)),
+                  "lead_steps_n": len(leads), "mean_lead_steps": float(np.mean(leads)) if leads else 0.0,
                   "max_lead_steps": int(max(leads)) if leads else 0} if realtime else None,
+        rtt_samples=list(s.rtt_ms), infer_samples=list(s.infer_ms),
     )
+
+
+def merge_summaries(parts: list[dict], episodes: list[EpisodeResult], env_id: str) -> RunSummary:
+    """One RunSummary from the per-episode runs of kf-eval --workers (``parts``: each episode's summary
+    dict, its raw round trips and server times), with ``episodes`` in seed order: the counts summed, the
+    percentiles over every round trip, the seam ratio pooled over the episodes' seam and in-chunk steps."""
+    sums = {k: sum(p["summary"][k] for p in parts) for k in ("steps", "chunks", "holds", "retries", "failovers",
+                                                             "failures", "clipped", "rejected_chunks", "late_steps",
+                                                             "dropped_steps")}
+    rtt = [x for p in parts for x in p["rtt_ms"]]
+    inf = [x for p in parts for x in p["infer_ms"]]
+    lengths = [e.steps for e in episodes]
+    firsts = [e.first_success_step for e in episodes if e.first_success_step is not None]
+    seam = [{"seam_sum": e.seam_jump * e.seams, "seam_n": e.seams, "within_sum": e.within_jump * e.within_steps,
+             "within_n": e.within_steps} for e in episodes]
+    rts = [p["summary"]["realtime"] for p in parts if p["summary"].get("realtime")]
+    realtime = None
+    if rts:
+        n = sum(r["lead_steps_n"] for r in rts)
+        realtime = {"control_hz": rts[0]["control_hz"], "overruns": sum(r["overruns"] for r in rts),
+                    "lead_steps_sum": sum(r["lead_steps_sum"] for r in rts), "lead_steps_n": n,
+                    "mean_lead_steps": sum(r["lead_steps_sum"] for r in rts) / n if n else 0.0,
+                    "max_lead_steps": max(r["max_lead_steps"] for r in rts)}
+    return RunSummary(
+        env=env_id, policy=parts[0]["summary"]["policy"], episodes=len(episodes),
+        success_rate=float(np.mean([e.success for e in episodes])),
+        ever_success_rate=float(np.mean([e.ever_success for e in episodes])),
+        episode_lengths=lengths, mean_length=float(np.mean(lengths)), latency_ms=_pct(rtt), server_infer_ms=_pct(inf),
+        wall_s=sum(p["summary"]["wall_s"] for p in parts), per_episode=episodes,
+        last_error=next((p["summary"]["last_error"] for p in reversed(parts) if p["summary"]["last_error"]), ""),
+        seam_ratio=pool_seams(seam), max_jump=max((e.max_jump for e in episodes), default=0.0),
+        mean_time_to_success=float(np.mean(firsts)) if firsts else None, realtime=realtime,
+        rtt_samples=rtt, infer_samples=inf, **sums)
 

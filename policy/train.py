@@ -13,6 +13,7 @@ and ``losses.png`` (the same as curves, when matplotlib is installed).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -77,6 +78,49 @@ class _Compiled:
 
     def __getattr__(self, name: str):
         return getattr(self._model, name)
+
+
+# TrainConfig fields that never reach the compiled graphs (the schedule, logging, seeds, data-side
+# augmentation, the EMA's decay): runs that differ only in these share a compile cache
+_CACHE_FREE = {"steps", "seed", "log_every", "ckpt_every", "val_fraction", "warmup_steps", "lr", "weight_decay",
+               "grad_clip", "mask_warmup_steps", "state_noise", "shift_aug", "ema_max_decay", "ema_power"}
+
+
+def _code_digest() -> str:
+    """SHA-256 of the model and loss code (policy/*.py): a change there is a new cache."""
+    h = hashlib.sha256()
+    for f in sorted(Path(__file__).resolve().parent.glob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def compile_cache_dir(model_cfg: dict, train_cfg: dict, obs_spec: dict, action_dim: int) -> Path:
+    """Where kf-train keeps torch.compile's caches for a run (FX graph, AOTAutograd, Inductor): one folder
+    per key, the key a hash of what shapes the graphs (the model config, the training config but for
+    ``_CACHE_FREE``, the observation spec, the action size, torch's version and the code of policy/).
+    Root: $KF_COMPILE_CACHE, else ~/.cache/koopmanflow/compile. Runs at other seeds, lengths or data of
+    the same shapes reuse it; another config or code version never sees it (torch keys its entries
+    by graph as well)."""
+    key = {"model": model_cfg, "train": {k: v for k, v in train_cfg.items() if k not in _CACHE_FREE},
+           "obs_spec": obs_spec, "action_dim": int(action_dim), "torch": torch.__version__, "code": _code_digest()}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    root = Path(os.environ.get("KF_COMPILE_CACHE") or Path.home() / ".cache" / "koopmanflow" / "compile")
+    return root / digest
+
+
+def use_compile_cache(path: Path) -> bool:
+    """Point torch's compile caches at ``path`` for this process (Inductor's cache directory, with the FX
+    graph and AOTAutograd caches on); True when it already held entries (a warm start)."""
+    path.mkdir(parents=True, exist_ok=True)
+    warm = any(path.iterdir())
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(path)
+    import torch._functorch.config as functorch_config
+    import torch._inductor.config as inductor_config
+
+    inductor_config.fx_graph_cache = True
+    functorch_config.enable_autograd_cache = True
+    return warm
 
 
 class LossModule(nn.Module):
@@ -338,6 +382,11 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         g.setdefault("initial_lr", tc.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(tc.warmup_steps, tc.steps), last_epoch=start - 1)
 
+    compile_info = None
+    if tc.compile:
+        cache = compile_cache_dir(run_cfg["model"], run_cfg["train"], d.obs_spec, d.buf.action_dim)
+        compile_info = {"cache_dir": str(cache), "warm": use_compile_cache(cache)}
+        history["compile"] = compile_info
     loss_mod: nn.Module = LossModule(model, compiled=tc.compile)
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
@@ -383,6 +432,8 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         for k, v in {"loss": float(total.detach()), **parts}.items():
             acc[k] = acc.get(k, 0.0) + v
         n_acc += 1
+        if step == start and compile_info is not None:  # the first step pays the compile (and so the cache)
+            compile_info["first_step_s"] = round(time.time() - t0, 2)
         if (step + 1) % tc.log_every == 0 or step + 1 == tc.steps:
             rec = {"step": step + 1, **{k: v / n_acc for k, v in acc.items()}, "grad_norm": float(grad_norm),
                    "lr": sched.get_last_lr()[0], "elapsed_s": time.time() - t0}

@@ -106,61 +106,152 @@ def _start_server(ckpt: Path, nfe: int | None, threads: int, timeout: float = 12
     return proc, ep
 
 
+def _open_source(where: dict):
+    """The chunk source of one evaluating process: the checkpoint in process, or a PolicyClient of a
+    kf-serve / kf-router endpoint (``where``: {"ckpt", "nfe", "threads"} or {"connect", "key", "mode"})."""
+    if "connect" in where:
+        from koopmanflow.protocol import TransportSettings
+
+        from koopmanflow.client.policy_client import PolicyClient
+
+        return PolicyClient.connect(where.get("key"), settings=TransportSettings(
+            mode=where.get("mode", "peer"), connect=list(where["connect"]), listen=[]), timeout=5.0,
+            connect_timeout=60.0)
+    from .local_policy import LocalPolicy
+
+    from koopmanflow.client.inprocess import InProcessSource
+
+    policy = LocalPolicy.load(where["ckpt"], nfe=where["nfe"], threads=where["threads"])
+    policy.warmup()
+    return InProcessSource(policy)
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(where: dict, env_id: str, instances: str | None, run_kw: dict) -> None:
+    """A --workers process: its own env and chunk source, kept for every episode it runs."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(int(where.get("threads") or 1))
+    from koopmanflow.client.runner import make_env
+
+    _WORKER.update(env=make_env(env_id, instances), source=_open_source(where), kw=run_kw)
+
+
+def _worker_episode(seed: int) -> dict:
+    """One episode in a --workers process (seeded by its env seed, as in the sequential run)."""
+    from dataclasses import asdict
+
+    from koopmanflow.client.runner import run_episodes
+
+    w = _WORKER
+    s = run_episodes(w["env"], w["source"], episodes=1, seed=seed, **w["kw"])
+    summary = {k: v for k, v in s.to_dict().items() if k != "per_episode"}
+    return {"episode": asdict(s.per_episode[0]), "summary": summary, "rtt_ms": list(s.rtt_samples),
+            "infer_ms": list(s.infer_samples), "metadata": w["source"].metadata}
+
+
+def _run_parallel(where: dict, env_id: str, instances: str | None, seeds: list[int], workers: int, run_kw: dict,
+                  progress: bool):
+    """The episodes in ``workers`` processes, each with its own env and source; the summary merged in
+    seed order, so it is the sequential run's (the same seeds, the same per-episode digests)."""
+    import multiprocessing as mp
+
+    from koopmanflow.client.runner import EpisodeResult, merge_summaries
+
+    ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no forked MuJoCo / OpenMP state
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(where, env_id, instances, run_kw)) as pool:
+        it = pool.imap(_worker_episode, seeds, chunksize=1)
+        bar = None
+        if progress:
+            try:
+                from tqdm import tqdm
+                bar = tqdm(total=len(seeds), desc=env_id, unit="ep")
+            except ImportError:
+                pass
+        parts = []
+        for r in it:
+            parts.append(r)
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+    eps = []
+    for i, r in enumerate(parts):
+        e = dict(r["episode"])
+        e["index"] = i
+        eps.append(EpisodeResult(**e))
+    return merge_summaries(parts, eps, env_id), parts[0]["metadata"]
+
+
 def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: int | None = None,
              instances: str | None = None, seed: int = DEFAULT_SEED, video: str | None = None, serve: bool = False,
              threads: int = 1, max_steps: int | None = None, progress: bool = True, delay_steps: int = 0,
-             blend: str = "replace", realtime: bool = False, control_hz: float | None = None) -> dict[str, Any]:
-    """Run the episodes and return the result record (what ``--json`` writes)."""
+             blend: str = "replace", realtime: bool = False, control_hz: float | None = None, workers: int = 1,
+             connect: list[str] | None = None, key: str | None = None, mode: str = "peer") -> dict[str, Any]:
+    """Run the episodes and return the result record (what ``--json`` writes).
+
+    workers > 1: the episodes run in that many processes, each with its own env and its own copy of the
+    policy (in process), or each a client of one kf-serve (``serve``) or of ``connect`` (a kf-serve or a
+    kf-router that many hosts share). Each episode is seeded by its env seed, so in process the result
+    is the sequential one, episode for episode. ``connect``: evaluate what is served there (no ckpt)."""
     from koopmanflow.client.runner import make_env, run_episodes
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     if nfe is not None and nfe < 1:
         raise ValueError(f"--nfe must be >= 1, got {nfe}")
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    if workers > 1 and video:
+        raise ValueError("--video writes one GIF per episode from one process: use --workers 1 with it")
+    if connect and serve:
+        raise ValueError("--connect evaluates a policy served elsewhere; --serve starts one here: pick one")
     _check_instances(env_id, instances)
     ckpt = Path(ckpt) if ckpt else BUNDLED_CKPT
     if not (ckpt / "config.json").exists() and (ckpt / "ckpt" / "config.json").exists():
         ckpt = ckpt / "ckpt"  # a kf-train run directory
-    if not (ckpt / "config.json").exists():
+    if not connect and not (ckpt / "config.json").exists():
         raise ValueError(f"no checkpoint at {ckpt} (expected a folder with config.json and model.safetensors, "
                          "as kf-train writes)")
-    env = make_env(env_id, instances, render=bool(video))
     server = None
+    remote = serve or bool(connect)
+    run_kw = dict(nfe=nfe, env_id=env_id, max_steps=max_steps, timeout=5.0 if remote else 60.0,
+                  delay_steps=delay_steps, blend=blend, realtime=realtime, control_hz=control_hz)
     t0 = time.perf_counter()
     try:
         if serve:
-            from koopmanflow.protocol import TransportSettings
-
-            from koopmanflow.client.policy_client import PolicyClient
-
             server, ep = _start_server(ckpt, nfe, threads)
-            source = PolicyClient.connect(None, settings=TransportSettings(connect=[ep], listen=[]), timeout=5.0,
-                                          connect_timeout=60.0)
+            where = {"connect": [ep], "key": None, "mode": "peer"}
+        elif connect:
+            where = {"connect": list(connect), "key": key, "mode": mode}
         else:
-            from .local_policy import LocalPolicy
-
-            from koopmanflow.client.inprocess import InProcessSource
-
-            policy = LocalPolicy.load(ckpt, nfe=nfe, threads=threads)
-            policy.warmup()
-            source = InProcessSource(policy)
-        try:
-            summary = run_episodes(env, source, episodes=episodes, seed=seed, nfe=nfe, video_dir=video,
-                                   env_id=env_id, progress=progress, max_steps=max_steps,
-                                   timeout=5.0 if serve else 60.0, delay_steps=delay_steps, blend=blend,
-                                   realtime=realtime, control_hz=control_hz)
-        finally:
-            if serve:
-                source.close()
+            where = {"ckpt": str(ckpt), "nfe": nfe, "threads": threads}
+        if workers > 1:
+            summary, md = _run_parallel(where, env_id, instances, list(range(seed, seed + episodes)), workers,
+                                        run_kw, progress)
+        else:
+            env = make_env(env_id, instances, render=bool(video))
+            try:
+                source = _open_source(where)
+                try:
+                    summary = run_episodes(env, source, episodes=episodes, seed=seed, video_dir=video,
+                                           progress=progress, **run_kw)
+                    md = source.metadata
+                finally:
+                    if remote:
+                        source.close()
+            finally:
+                env.close()
     finally:
-        env.close()
         if server is not None:
             server.send_signal(signal.SIGINT)
             try:
                 server.wait(30)
             except subprocess.TimeoutExpired:
                 server.kill()
-    md = source.metadata
     per = [{"seed": r.seed, "success": r.success, "ever_success": r.ever_success, "length": r.steps,
             "return": r.reward, "actions_sha1": r.actions_sha1, "first_success_step": r.first_success_step,
             "holds": r.holds, "seams": r.seams, "seam_jump": r.seam_jump, "within_jump": r.within_jump,
@@ -168,10 +259,12 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
     n_ok = sum(p["success"] for p in per)
     return {
         "command": shlex.join(["kf-eval", *sys.argv[1:]]) if Path(sys.argv[0]).name == "kf-eval" else None,
-        "ckpt": str(ckpt), "checkpoint": _training_summary(ckpt), "policy": md.name, "env": env_id,
+        "ckpt": None if connect else str(ckpt), "checkpoint": {} if connect else _training_summary(ckpt),
+        "policy": md.name, "env": env_id,
         "instances": instances or ("seen" if env_id.startswith("dexart-") else None),
         "nfe": int(nfe or md.default_nfe), "seed": seed, "episodes": episodes,
-        "mode": "served" if serve else "in-process", "success_rate": n_ok / len(per),
+        "mode": "served" if serve else "remote" if connect else "in-process", "workers": workers,
+        "success_rate": n_ok / len(per),
         "successes": n_ok, "ever_success_rate": summary.ever_success_rate,
         "mean_length": summary.mean_length, "max_steps": max_steps,
         "latency_ms": summary.latency_ms, "holds": summary.holds, "clipped": summary.clipped,
@@ -222,6 +315,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-steps", type=int, default=None,
                     help="cut every episode after this many steps (quick checks; success is then judged there)")
     add_execution_args(ap)
+    ap.add_argument("--workers", type=int, default=1, metavar="N",
+                    help="run the episodes in N processes, each with its own env and policy copy (or a client of "
+                         "--serve's kf-serve, or of --connect); the same episodes as one process (default 1)")
+    ap.add_argument("--connect", nargs="+", default=None, metavar="ENDPOINT",
+                    help="evaluate the policy served at this Zenoh endpoint (a kf-serve, or a kf-router that "
+                         "replicas on other hosts share) instead of a checkpoint here")
+    ap.add_argument("--key", default=None, help="with --connect: '<prefix>/<policy>' (default: the one policy served)")
+    ap.add_argument("--mode", choices=["peer", "client"], default="peer",
+                    help="with --connect: the Zenoh mode (client for a kf-router)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -234,7 +336,8 @@ def main(argv: list[str] | None = None) -> int:
         r = evaluate(a.ckpt, a.env, episodes=a.episodes, nfe=a.nfe, instances=a.instances, seed=a.seed,
                      video=a.video, serve=a.serve, threads=a.threads, max_steps=a.max_steps,
                      progress=not a.no_progress, delay_steps=a.delay_steps, blend=a.blend,
-                     realtime=a.realtime, control_hz=a.control_hz)
+                     realtime=a.realtime, control_hz=a.control_hz, workers=a.workers, connect=a.connect,
+                     key=a.key, mode=a.mode)
     except (ValueError, RuntimeError, KeyError) as e:
         print(f"kf-eval: error: {e}", file=sys.stderr)
         return 2

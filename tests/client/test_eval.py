@@ -69,3 +69,30 @@ def test_a_delay_and_a_join_are_recorded_and_change_the_episode(procs, tiny_ckpt
     assert a["per_episode"][0]["actions_sha1"] != b["per_episode"][0]["actions_sha1"]  # the delay is real
     rc, out = _run(procs, *common, "--delay-steps", 4)  # T = 4: nothing of the chunk would be left to run
     assert rc == 2 and "delay_steps 4 must be in [0, horizon=4)" in out
+
+
+def test_workers_give_the_sequential_episodes_and_connect_evaluates_a_served_policy(procs, tiny_ckpt, tmp_path):
+    from loopback import endpoint
+
+    ck = tiny_ckpt(ENV_ID)
+    common = ["--env", ENV_ID, "--episodes", 3, "--max-steps", STEPS, "--seed", 11]
+    rc, out = _run(procs, "--ckpt", ck, *common, "--json", tmp_path / "w1.json")
+    assert rc == 0, out
+    rc, out = _run(procs, "--ckpt", ck, *common, "--json", tmp_path / "w2.json", "--workers", 2)
+    assert rc == 0, out
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("w1.json", "w2.json"))
+    assert b["workers"] == 2 and a["workers"] == 1
+    assert [e["seed"] for e in b["per_episode"]] == [11, 12, 13]
+    assert [e["actions_sha1"] for e in a["per_episode"]] == [e["actions_sha1"] for e in b["per_episode"]]
+    assert a["successes"] == b["successes"] and a["execution"]["seam_ratio"] == pytest.approx(b["execution"]["seam_ratio"])
+    # --connect: the same episodes from a kf-serve elsewhere (here on loopback), two workers sharing it
+    ep = endpoint()
+    server = procs("kf-serve", "--ckpt", ck, "--listen", ep, "--max-batch", 1)
+    server.wait_for("kf-serve: serving")
+    rc, out = _run(procs, *common, "--json", tmp_path / "c.json", "--connect", ep, "--workers", 2)
+    assert rc == 0, out
+    c = json.loads((tmp_path / "c.json").read_text())
+    assert c["mode"] == "remote" and c["ckpt"] is None and c["latency_ms"]["p50"] > 0
+    assert [e["actions_sha1"] for e in c["per_episode"]] == [e["actions_sha1"] for e in a["per_episode"]]
+    rc, out = _run(procs, "--ckpt", ck, *common, "--workers", 0)
+    assert rc == 2 and "--workers must be >= 1" in out

@@ -182,3 +182,32 @@ def test_the_predicting_readouts_and_rtc_train_and_serve(data, tmp_path, sets):
     obs = {"agent_pos": np.zeros((2, 2, rt.obs_spec["agent_pos"]["shape"][0]), np.float32)}
     out = rt.predict(obs, seeds=[0, 1])
     assert np.isfinite(out["actions"]).all() and np.isfinite(out["energy_var"]).all()
+
+
+def test_the_compile_cache_is_keyed_by_what_shapes_the_graphs(tmp_path, monkeypatch):
+    import dataclasses
+
+    from koopmanflow.policy.config import get_preset, to_dict
+    from koopmanflow.policy.train import compile_cache_dir, use_compile_cache
+
+    monkeypatch.setenv("KF_COMPILE_CACHE", str(tmp_path / "cc"))
+    p = get_preset("small")
+    spec = {"agent_pos": {"shape": [30], "dtype": "float32"}}
+
+    def key(model=None, train=None, spec=spec, a=30):
+        return compile_cache_dir(to_dict(model or p.model), to_dict(train or p.train), spec, a)
+
+    base = key()
+    assert base.parent == tmp_path / "cc"
+    # another seed, length, schedule or augmentation: the same graphs, the same cache
+    assert key(train=dataclasses.replace(p.train, seed=3, steps=99, lr=1e-3, state_noise=0.15)) == base
+    # another config of what is compiled, another thread count, another env's shapes: another cache
+    for other in (key(model=dataclasses.replace(p.model, alpha=0.8)), key(model=dataclasses.replace(p.model, dmd_step="forecast")),
+                  key(train=dataclasses.replace(p.train, batch_size=64)),
+                  key(train=dataclasses.replace(p.train, num_threads=1)),
+                  key(spec={"agent_pos": {"shape": [39], "dtype": "float32"}}), key(a=4)):
+        assert other != base
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
+    assert use_compile_cache(base) is False and os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(base)
+    (base / "fxgraph").mkdir()
+    assert use_compile_cache(base) is True  # entries there: a warm start

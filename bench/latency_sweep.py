@@ -1,0 +1,161 @@
+"""Success against inference delay, per chunk-join strategy: the figures behind docs/deploy.md's advice.
+
+    python bench/latency_sweep.py --ckpt dexart-bucket=checkpoints/dexart-bucket-small \\
+        [--rtc-ckpt dexart-bucket=runs/bucket-rtc] [--delays 0 1 2 3] \\
+        [--strategies replace weighted_average temporal_ensemble rtc] [--episodes 50] [--workers 2] \\
+        [--wallclock-ms 0 50 100 --control-hz 20] [--out results/latency_sweep.json]
+
+Cells, each kf-eval's own run (server/evaluate.py) on 50 episodes from seed 100000:
+- deterministic delays (``--delay-steps d``, the Kinetix protocol: the chunk asked at step t is usable
+  at t + d while the old one runs): every task x d x strategy;
+- wall clock (``--realtime`` at ``--control-hz``) against a kf-serve with ``--inject-delay-ms MS``
+  (a test aid that slows every inference by MS): every task x MS x strategy.
+``rtc`` runs the task's ``--rtc-ckpt`` (a policy trained with ``model.rtc_max_delay``), the others
+its ``--ckpt``; a task without an RTC checkpoint gets no rtc cells. Each cell records success, mean
+time to success, holds, the seam ratio (mean |delta a| at seams over inside chunks) and the largest
+jump. The results file is rewritten after every cell, and a cell already in it is not run again, so
+an interrupted sweep resumes. ``--png`` plots success against delay, one line per strategy and task.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _proc import free_port, stop  # noqa: E402
+
+
+def _pairs(items: list[str], flag: str) -> dict[str, str]:
+    out = {}
+    for it in items or []:
+        task, sep, path = it.partition("=")
+        if not sep:
+            raise SystemExit(f"{flag} takes TASK=CHECKPOINT, got {it!r}")
+        out[task] = path
+    return out
+
+
+def _cell_record(r: dict) -> dict:
+    ex = r["execution"]
+    return {"success_rate": r["success_rate"], "successes": r["successes"], "episodes": r["episodes"],
+            "mean_time_to_success": ex["mean_time_to_success"], "holds": r["holds"], "seam_ratio": ex["seam_ratio"],
+            "max_jump": ex["max_jump"], "late_steps": ex["late_steps"], "dropped_steps": ex["dropped_steps"],
+            "realtime": ex.get("realtime"), "latency_ms": r["latency_ms"], "wall_s": r["wall_s"],
+            "checkpoint": r["checkpoint"].get("name"), "code_revision": r["checkpoint"].get("code_revision")}
+
+
+def _serve(ckpt: str, delay_ms: float):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cmd = [str(Path(sys.executable).parent / "kf-serve"), "--ckpt", ckpt, "--listen", ep, "--threads", "1"]
+    if delay_ms > 0:
+        cmd += ["--inject-delay-ms", f"{delay_ms:g}:{delay_ms / 10:g}"]
+    env = {**os.environ, "RERUN_ANALYTICS": "false", "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    for line in proc.stdout:
+        if line.startswith("kf-serve: serving"):
+            break
+    else:
+        raise SystemExit(f"kf-serve exited ({proc.wait()}) before serving")
+    import threading
+
+    threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
+    return proc, ep
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--ckpt", action="append", required=True, metavar="TASK=CKPT")
+    ap.add_argument("--rtc-ckpt", action="append", default=[], metavar="TASK=CKPT")
+    ap.add_argument("--delays", type=int, nargs="+", default=[0, 1, 2, 3])
+    ap.add_argument("--strategies", nargs="+", default=["replace", "weighted_average", "temporal_ensemble", "rtc"])
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--wallclock-ms", type=float, nargs="*", default=[])
+    ap.add_argument("--control-hz", type=float, default=20.0)
+    ap.add_argument("--out", default="results/latency_sweep.json")
+    ap.add_argument("--png", default=None)
+    a = ap.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("RERUN_ANALYTICS", "false")
+    from koopmanflow.server.evaluate import evaluate
+
+    ckpts, rtc = _pairs(a.ckpt, "--ckpt"), _pairs(a.rtc_ckpt, "--rtc-ckpt")
+    out = Path(a.out)
+    res = json.loads(out.read_text()) if out.exists() else {"cells": {}}
+    res.update(command=" ".join(["python", "bench/latency_sweep.py", *(argv if argv is not None else sys.argv[1:])]),
+               ckpts=ckpts, rtc_ckpts=rtc, episodes=a.episodes)
+
+    def save() -> None:
+        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(res, indent=1) + "\n")
+        os.replace(tmp, out)
+
+    def plan():
+        for task, ck in ckpts.items():
+            for s in a.strategies:
+                if s == "rtc" and task not in rtc:
+                    continue
+                path = rtc[task] if s == "rtc" else ck
+                for d in a.delays:
+                    yield f"{task}|steps|{d}|{s}", task, path, s, {"delay_steps": d}
+                for ms in a.wallclock_ms:
+                    yield f"{task}|wallclock|{ms:g}|{s}", task, path, s, {"wallclock_ms": ms}
+
+    for key, task, path, strategy, how in plan():
+        if key in res["cells"]:
+            continue
+        t0 = time.time()
+        inst = "seen" if task.startswith("dexart-") else None
+        if "delay_steps" in how:
+            r = evaluate(path, task, episodes=a.episodes, instances=inst, delay_steps=how["delay_steps"],
+                         blend=strategy, workers=a.workers, progress=False)
+        else:
+            proc, ep = _serve(path, how["wallclock_ms"])
+            try:
+                r = evaluate(None, task, episodes=a.episodes, instances=inst, blend=strategy, realtime=True,
+                             control_hz=a.control_hz, workers=1, connect=[ep], progress=False)
+            finally:
+                stop(proc, sig=signal.SIGINT)
+        res["cells"][key] = {"task": task, "ckpt": path, "strategy": strategy, **how, **_cell_record(r)}
+        save()
+        print(f"{key}: {r['successes']}/{r['episodes']} ({time.time() - t0:.0f} s)", flush=True)
+    if a.png:
+        plot(res, Path(a.png))
+    return 0
+
+
+def plot(res: dict, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({c["task"] for c in res["cells"].values()})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        cells = [c for c in res["cells"].values() if c["task"] == task and "delay_steps" in c]
+        for s in sorted({c["strategy"] for c in cells}):
+            pts = sorted((c["delay_steps"], 100 * c["success_rate"]) for c in cells if c["strategy"] == s)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=s)
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("delay d (steps)")
+        ax.set_ylabel("success % (50 episodes)")
+        ax.set_ylim(0, 105)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
