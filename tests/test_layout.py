@@ -45,7 +45,9 @@ ALLOWED_FROM_CLIENT = {"koopmanflow.client.runner", "koopmanflow.client.inproces
 
 @pytest.mark.parametrize("path,imps", list(modules("server")), ids=lambda x: getattr(x, "name", ""))
 def test_server_uses_only_the_clients_runner_and_in_process_source(path, imps):
-    allowed = ALLOWED_FROM_CLIENT | ({"koopmanflow.client.policy_client"} if path.name == "evaluate.py" else set())
+    # kf-eval also connects a PolicyClient (--serve, --connect) and shares kf-client's execution flags
+    allowed = ALLOWED_FROM_CLIENT | ({"koopmanflow.client.policy_client", "koopmanflow.client.executor"}
+                                     if path.name == "evaluate.py" else set())
     used = {m.rsplit(".", 1)[0] if m.count(".") > 2 else m for m in imps if m.startswith("koopmanflow.client")}
     assert used <= allowed, f"{path.name} imports {sorted(used - allowed)} of the client"
 
