@@ -29,7 +29,7 @@ from .normalizer import Normalizer
 
 FORMAT = "koopmanflow-checkpoint"
 FORMAT_VERSION = 1
-WEIGHTS, CONFIG = "model.safetensors", "config.json"
+WEIGHTS, CONFIG, RUN_CONFIG = "model.safetensors", "config.json", "run_config.json"
 
 
 class CheckpointError(KoopmanflowError, RuntimeError):
@@ -82,8 +82,10 @@ def _state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 def save_checkpoint(path: str | Path, model: KoopmanFlowNet, normalizer: Normalizer, obs_spec: dict,
                     name: str, default_nfe: int, training: dict[str, Any] | None = None,
-                    action_low: list[float] | None = None, action_high: list[float] | None = None) -> Path:
-    """Write the (EMA) model as a checkpoint directory at ``path``."""
+                    action_low: list[float] | None = None, action_high: list[float] | None = None,
+                    run_config: dict[str, Any] | None = None) -> Path:
+    """Write the (EMA) model as a checkpoint directory at ``path``; ``run_config``: kf-train's resolved
+    config of the run, written beside it as ``run_config.json`` (how the checkpoint was trained)."""
     path = Path(path)
     if action_low is None and "action" in normalizer.stats:
         action_low, action_high = normalizer.stats["action"]["min"], normalizer.stats["action"]["max"]
@@ -112,6 +114,8 @@ def save_checkpoint(path: str | Path, model: KoopmanFlowNet, normalizer: Normali
             "weights_sha256": sha256(d / WEIGHTS),
         }
         (d / CONFIG).write_text(json.dumps(cfg, indent=2))
+        if run_config is not None:
+            (d / RUN_CONFIG).write_text(json.dumps(run_config, indent=1))
 
     _atomic_dir(path, write)
     return path

@@ -332,3 +332,59 @@ def override(cfg, **kw):
     if bad:
         raise ConfigError(f"{type(cfg).__name__} has no field(s) {bad}")
     return dataclasses.replace(cfg, **kw)
+
+
+# ---------------------------------------------------------------------------------------------- experiments
+@dataclass(frozen=True)
+class Experiment:
+    """A named training recipe (``kf-train --experiment NAME``): a preset, its overrides, its budget,
+    and the demonstrations it expects (the kf-collect command that makes them). What a results file
+    or a script names instead of a string of ``--set`` flags."""
+
+    name: str
+    config: str
+    sets: tuple[str, ...] = ()
+    steps: int | None = None
+    data: str = ""
+    doc: str = ""
+
+
+_T4 = ("model.alpha=0.8",)  # at T = 4 the mask needs alpha 0.8 to leave the variant branch a bin (docs/model.md)
+_DEXART = (*_T4, "train.state_noise=0.15")  # dexart's absolute base targets (docs/training.md)
+_DEXART_DATA = "kf-collect --env {task} --episodes 100 --out data/{task}.zarr --seed 1000"
+_MW_DATA = "kf-collect --env {task} --episodes 10 --out data/{short}.zarr --seed 1000"
+
+
+def _experiments() -> dict[str, Experiment]:
+    out = [Experiment("dexart-bucket-small", "small", (*_DEXART, "train.num_threads=1"), 8000,
+                      "kf-collect --env dexart-bucket --episodes 100 --out data/dexart-bucket-wide.zarr --seed 1000",
+                      "the bundled checkpoint (checkpoints/dexart-bucket-small), 95 train / 5 held-out episodes")]
+    methods = {"koopmanflow": "small", "cfm": "small:cfm", "fm": "small:fm"}
+    for m, cfg in methods.items():
+        out.append(Experiment(f"ladder-metaworld-{m}", cfg, (*_T4, "train.num_threads=1"), 1500, _MW_DATA,
+                              "the ladder's MetaWorld cell (scripts/ladder.sh)"))
+        out.append(Experiment(f"ladder-dexart-{m}", cfg, (*_DEXART, "train.num_threads=1"), 4000, _DEXART_DATA,
+                              "the ladder's dexart cell (scripts/ladder.sh)"))
+    claim = {"koopmanflow": ("small", ()), "cfm": ("small:cfm", ()), "mlp_readout": ("small:mlp_readout", ()),
+             "dmd_identity": ("small", ("model.dmd_step=identity",))}
+    for m, (cfg, extra) in claim.items():
+        out.append(Experiment(f"bucket-claim-{m}", cfg, (*_DEXART, "train.num_threads=1", *extra), 4000,
+                              _DEXART_DATA.format(task="dexart-bucket"),
+                              "the pre-registered dexart-bucket test (scripts/bucket_claim.sh, docs/benchmarks.md)"))
+    ablations = {"full": ("small", ()), "dec": ("small", ("train.use_decoupled=true", "train.lambda_dec=0.5")),
+                 "mlp_readout": ("small:mlp_readout", ()), "no_reg": ("small", ("train.use_reg=false",)),
+                 "no_ct": ("small", ("train.use_ct=false",)), "dmd_advance": ("small", ("model.dmd_step=advance",)),
+                 "dmd_identity": ("small", ("model.dmd_step=identity",))}
+    for v, (cfg, extra) in ablations.items():
+        out.append(Experiment(f"ablation-{v}", cfg, (*_T4, *extra), None, "",
+                              "an ablation of scripts/ablations.sh (the task's ladder budget: --steps)"))
+    return {e.name: e for e in out}
+
+
+EXPERIMENTS: dict[str, Experiment] = _experiments()
+
+
+def get_experiment(name: str) -> Experiment:
+    if name not in EXPERIMENTS:
+        raise ConfigError(f"unknown experiment {name!r}; expected one of {sorted(EXPERIMENTS)}")
+    return EXPERIMENTS[name]

@@ -30,7 +30,7 @@ import torch.nn as nn
 from torch.profiler import record_function
 
 from .checkpoint import CheckpointError, load_train_state, read_train_meta, save_checkpoint, save_train_state
-from .config import ConfigError, Preset, get_preset, model_config_from_dict, override, to_dict
+from .config import EXPERIMENTS, ConfigError, Preset, get_experiment, get_preset, model_config_from_dict, override, to_dict
 from .dataset import DatasetError, SequenceSampler, load_replay_buffers, shift_batch, split_episodes
 from .ema import EMA
 from .hkffn import mask_line
@@ -267,6 +267,17 @@ class _Data:
     norm: Normalizer
 
 
+def resolve_experiment(experiment: str | None, config: str | None, overrides, steps):
+    """(config, overrides, steps) of a run: a named experiment's preset, its overrides then the caller's,
+    its steps unless the caller gives some; without one, ``config`` (default ``small``)."""
+    if experiment is None:
+        return config or "small", list(overrides or []), steps
+    exp = get_experiment(experiment)
+    if config is not None and config != exp.config:
+        raise ConfigError(f"--experiment {experiment} is --config {exp.config}; leave --config out")
+    return exp.config, [*exp.sets, *(overrides or [])], steps if steps is not None else exp.steps
+
+
 def _preset(config: str, overrides, steps, batch_size, seed) -> Preset:
     p = apply_overrides(get_preset(config), overrides or [])
     if steps is not None:
@@ -356,10 +367,13 @@ def _freeze_masks(model, alpha_warn: bool) -> None:
 def train(data: str | Path | list, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
           seed: int | None = None, device: str = "cpu", overrides: list[str] | None = None, name: str | None = None,
           obs_keys: list[str] | None = None, progress: bool = True, keep_every: int = 0,
-          val_data: str | Path | list | None = None) -> dict[str, Any]:
+          val_data: str | Path | list | None = None, experiment: str | None = None) -> dict[str, Any]:
     """Train (or resume) a run; returns the summary written to ``losses.json``. ``val_data``: demonstrations
     to measure the held-out error on, so that every episode of ``data`` trains (default: hold out a
-    ``train.val_fraction`` of ``data``'s episodes)."""
+    ``train.val_fraction`` of ``data``'s episodes). ``experiment``: a named recipe (config.EXPERIMENTS) whose
+    preset, overrides and steps apply first (``config`` must then be None; ``overrides`` and ``steps`` go on
+    top). The resolved config is written as ``run_config.json`` into the run and into every checkpoint."""
+    config, overrides, steps = resolve_experiment(experiment, config, overrides, steps)
     p = _preset(config, overrides, steps, batch_size, seed)
     tc, mc = p.train, p.model
     world, rank, device = _distributed(device)
@@ -374,10 +388,11 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
     model.set_training_shortcuts(tc.shortcuts)
     ema.model.set_teacher_shortcuts(tc.shortcuts)
     opt = make_optimizer(model, tc)
-    run_cfg = {"config": config, "model": to_dict(mc), "train": to_dict(tc), "default_nfe": p.default_nfe,
-               "data": _data_str(data), "val_data": _data_str(val_data) if val_data else None,
-               "obs_spec": d.obs_spec, "world_size": world}
+    run_cfg = {"experiment": experiment, "config": config, "overrides": list(overrides or []), "model": to_dict(mc),
+               "train": to_dict(tc), "default_nfe": p.default_nfe, "data": _data_str(data),
+               "val_data": _data_str(val_data) if val_data else None, "obs_spec": d.obs_spec, "world_size": world}
     start, history, norm = _resume(out, model, ema, opt, run_cfg, {"run": run_cfg, "train": [], "val": []}, d.norm)
+    _write_json(out / "run_config.json", run_cfg)
     for g in opt.param_groups:
         g.setdefault("initial_lr", tc.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(tc.warmup_steps, tc.steps), last_epoch=start - 1)
@@ -402,12 +417,14 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         if p.default_nfe != 1:
             val[f"val_mse_nfe{p.default_nfe}"] = evaluate(ema.model, d.val_sampler, norm, p.default_nfe, device)
         history["val"].append(val)
-        training = {"steps": step, "config": config, "data": _data_str(data), "seed": tc.seed, "world_size": world,
+        training = {"steps": step, "experiment": experiment, "config": config, "data": _data_str(data), "seed": tc.seed,
+                    "world_size": world,
                     "train_episodes": int(len(d.train_eps)), "val_episodes": int(len(d.val_eps)),
                     **({"val_data": _data_str(val_data)} if val_data else {}), **val}
-        save_checkpoint(out / "ckpt", ema.model, norm, d.obs_spec, name, p.default_nfe, training)
+        save_checkpoint(out / "ckpt", ema.model, norm, d.obs_spec, name, p.default_nfe, training, run_config=run_cfg)
         if keep_every and step % keep_every == 0:  # a snapshot kept for success-against-samples curves
-            save_checkpoint(out / f"ckpt-{step:06d}", ema.model, norm, d.obs_spec, name, p.default_nfe, training)
+            save_checkpoint(out / f"ckpt-{step:06d}", ema.model, norm, d.obs_spec, name, p.default_nfe, training,
+                            run_config=run_cfg)
         save_train_state(out, model, ema.model, opt, {"step": step, "ema_step": ema.step, "run": run_cfg,
                                                       "normalizer": norm.to_dict()})
         _write_json(out / "losses.json", history)
@@ -456,7 +473,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kf-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, nargs="+",
                     help="zarr replay buffer(s) (DP3/ManiFlow layout), e.g. from kf-collect; several are combined")
-    ap.add_argument("--config", default="small", help="tiny | small | small-h16 | paper, optionally :fm | :cfm | :mlp_readout")
+    ap.add_argument("--config", default=None,
+                    help="tiny | small | small-h16 | paper, optionally :fm | :cfm | :mlp_readout (default small)")
+    ap.add_argument("--experiment", default=None, metavar="NAME",
+                    help="a named recipe (its preset, --set overrides and steps; yours go on top): "
+                         + ", ".join(sorted(EXPERIMENTS)))
     ap.add_argument("--out", required=True, help="run directory (resumed if it holds train_state/)")
     ap.add_argument("--steps", type=int, help="total optimizer steps (default: the config's)")
     ap.add_argument("--batch-size", type=int)
@@ -480,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         h = train(a.data, a.config, a.out, a.steps, a.batch_size, a.seed, a.device, a.set, a.name, a.obs_keys,
-                  progress=not a.no_progress, keep_every=a.keep_every, val_data=a.val_data)
+                  progress=not a.no_progress, keep_every=a.keep_every, val_data=a.val_data, experiment=a.experiment)
     except (ConfigError, CheckpointError, ValueError) as e:
         print(f"kf-train: error: {e}", file=sys.stderr)
         return 2

@@ -211,3 +211,28 @@ def test_the_compile_cache_is_keyed_by_what_shapes_the_graphs(tmp_path, monkeypa
     assert use_compile_cache(base) is False and os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(base)
     (base / "fxgraph").mkdir()
     assert use_compile_cache(base) is True  # entries there: a warm start
+
+
+def test_the_bundled_checkpoint_carries_its_recipe_and_the_experiment_starts_from_it(data, tmp_path):
+    from pathlib import Path
+
+    from koopmanflow.policy.config import ConfigError
+
+    bundled = json.loads((Path(__file__).resolve().parents[2] / "checkpoints" / "dexart-bucket-small" /
+                          "run_config.json").read_text())
+    assert bundled["experiment"] == "dexart-bucket-small" and bundled["train"]["steps"] == 8000
+    h = train(data, None, tmp_path / "run", steps=2, progress=False, obs_keys=["agent_pos"],
+              experiment="dexart-bucket-small", overrides=["train.compile=false", "train.batch_size=8"])
+    run = json.loads((tmp_path / "run" / "run_config.json").read_text())
+    assert run == json.loads((tmp_path / "run" / "ckpt" / "run_config.json").read_text()) == h["run"]
+    assert run["experiment"] == "dexart-bucket-small" and run["config"] == bundled["config"] == "small"
+    assert run["model"] == bundled["model"]  # the same architecture, field for field
+    diff = {k for k in bundled["train"] if run["train"][k] != bundled["train"][k]}
+    assert diff == {"steps", "compile", "batch_size"}  # exactly what this test changed
+    assert run["overrides"] == bundled["overrides"] + ["train.compile=false", "train.batch_size=8"]
+    cfg = json.loads((tmp_path / "run" / "ckpt" / "config.json").read_text())
+    assert cfg["training"]["experiment"] == "dexart-bucket-small"
+    with pytest.raises(ConfigError, match="leave --config out"):
+        train(data, "tiny", tmp_path / "x", experiment="dexart-bucket-small")
+    with pytest.raises(ConfigError, match="unknown experiment"):
+        train(data, None, tmp_path / "y", experiment="nope")
