@@ -30,7 +30,8 @@ Joins (``blend``), on the steps both the queue and a new chunk cover:
   policy continues; the new chunk then replaces the queue from its first usable step. A policy that
   takes no prefix makes this ``replace``.
 A *seam* is the step at which a chunk's first action is executed; the runner measures the jumps
-there against those inside chunks.
+there against those inside chunks. Each queued action carries its chunk's v_inv / v_var energies at
+that step (``energy`` after ``act``), mixed by a join with the same weights as the action.
 
 Safety. A chunk with any NaN/inf is rejected whole. Each action is clipped to [low, high]. When no
 action is queued for a step (no chunk yet, or requests failing), the watchdog returns the last
@@ -123,6 +124,7 @@ class ChunkExecutor:
         self.stats = ExecutorStats()
         self.generation = 0
         self.seam = False  # whether the last act() executed a chunk's first action
+        self.energy: tuple[float, float] | None = None  # (v_inv, v_var) energy of the last executed step
         self.reset()
 
     # ------------------------------------------------------------------ schedule
@@ -167,8 +169,11 @@ class ChunkExecutor:
         self.seam = step in self._seams
         if step not in self._queue:
             self.stats.holds += 1
+            self.energy = None
             return self._hold.copy(), True
-        a = self._queue[step]
+        q = self._queue[step]
+        A = self.low.shape[0]
+        a, self.energy = q[:A], (float(q[A]), float(q[A + 1]))
         self._drop(step)
         clipped = np.clip(a, self.low, self.high)
         if not np.array_equal(clipped, a):
@@ -183,7 +188,7 @@ class ChunkExecutor:
         for s in range(start, start + n):
             if s not in self._queue:
                 break
-            out.append(self._queue[s])
+            out.append(self._queue[s][: self.low.shape[0]])
         return np.asarray(out, np.float32).reshape(len(out), self.low.shape[0])
 
     # ------------------------------------------------------------------ internals
@@ -256,6 +261,12 @@ class ChunkExecutor:
             return
         self.stats.chunks += 1
         self._seams.add(start)
+        energies = np.zeros((self.horizon, 2), np.float32)  # each step's (v_inv, v_var) energy rides with its action
+        for j, e in enumerate((chunk.energy_inv, chunk.energy_var)):
+            e = np.asarray(e, np.float32).reshape(-1) if e is not None else np.zeros(0, np.float32)
+            if e.shape == (self.horizon,) and np.isfinite(e).all():
+                energies[:, j] = e
+        a = np.concatenate([a, energies], axis=1)  # (T, A + 2): a join mixes the energies as it mixes the actions
         for s in range(start, end):
             new = a[s - req.asked]
             old = self._queue.get(s)

@@ -103,7 +103,8 @@ class PolicyEnv(gymnasium.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(a)
         self.stack.push(obs)
         info = dict(info)
-        info["policy"] = {"held": held, "step": self.t, "action": a, "seam": self.executor.seam}
+        info["policy"] = {"held": held, "step": self.t, "action": a, "seam": self.executor.seam,
+                          "energy": self.executor.energy}
         if self.telemetry is not None:
             st = self.executor.stats
             rtt = st.rtt_ms[-1] if st.chunks > chunks and st.rtt_ms else None

@@ -67,6 +67,7 @@ class EpisodeResult:
     within_jump: float = 0.0  # mean |delta a| at the other executed steps
     within_steps: int = 0  # how many steps within_jump averages
     max_jump: float = 0.0  # the largest |delta a| of the episode
+    analysis: dict | None = None  # koopmanflow.analysis.episode_stats of the episode (with analysis_alpha)
 
 
 @dataclass
@@ -100,6 +101,9 @@ class RunSummary:
     """mean first step at which the criterion held, over the episodes where it did"""
     late_steps: int = 0
     dropped_steps: int = 0
+    analysis: dict | None = None
+    """koopmanflow.analysis.pool_stats over the episodes: v_var's correlation with the env's events, the naive
+    high-pass's, v_inv's Event/Away ratio (with analysis_alpha)"""
     realtime: dict | None = None
     """with --realtime: the control rate, steps that overran their period, the lead the requests left with"""
     rtt_samples: list[float] = field(default_factory=list, repr=False)  # raw round trips (merging; not in to_dict)
@@ -212,7 +216,8 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
                  prefetch: int = 0, timeout: float = 1.0, nfe: int | None = None, stop_on_success: bool = False,
                  video_dir: str | Path | None = None, env_id: str = "", progress: bool = False,
                  recording: str | None = None, telemetry=None, delay_steps: int = 0,
-                 blend: str = "replace", realtime: bool = False, control_hz: float | None = None) -> RunSummary:
+                 blend: str = "replace", realtime: bool = False, control_hz: float | None = None,
+                 analysis_alpha: float | None = None, seeds: list[int] | None = None) -> RunSummary:
     """Run ``episodes`` episodes (seeds seed, seed+1, ...) and summarise them.
 
     telemetry: an optional ClientTelemetry (client/telemetry.py) that logs every step to Rerun.
@@ -221,7 +226,13 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
     dt) whether or not a chunk has arrived; each request leaves early enough for the measured delay
     (``delay_lead``), and a late chunk is aligned by step index. The first chunk of an episode is
     waited for (the arm starts from rest), and the clock starts when it is there.
+    analysis_alpha: also the decomposition's analysis numbers (koopmanflow/analysis.py) from every
+    executed step's energies, the env's events and the executed actions, the naive high-pass dropping
+    this share of the energy (the policy's alpha).
+    seeds: the episodes' seeds, in order (default seed, seed + 1, ...; ``episodes`` is then len(seeds)).
     """
+    seed_of = list(seeds) if seeds is not None else [seed + i for i in range(episodes)]
+    episodes = len(seed_of)
     if realtime and delay_steps:
         raise ValueError("--realtime and --delay-steps exclude each other: the delay is either measured on the "
                          "wall clock or fixed in steps")
@@ -247,13 +258,14 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
             pass
     for i in range(episodes):
         t0, holds0 = time.perf_counter(), ex.stats.holds
-        obs, info = penv.reset(seed=seed + i)
+        obs, info = penv.reset(seed=seed_of[i])
         frames = [penv.render()] if video_dir else []
         success, reward, steps = bool(info.get("success", False)), 0.0, 0
         ever = success
         first = 0 if success else None
         digest = hashlib.sha1()
         acts, seams, held = [], [], []
+        trace_steps, trace_inv, trace_var, event_steps = [], [], [], []
         clock = None
         while steps < cap:
             if realtime:
@@ -269,6 +281,12 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
             acts.append(np.asarray(pol["action"], np.float32))
             seams.append(bool(pol.get("seam", False)))
             held.append(bool(pol["held"]))
+            if analysis_alpha is not None and pol.get("energy") is not None:
+                trace_steps.append(steps)
+                trace_inv.append(pol["energy"][0])
+                trace_var.append(pol["energy"][1])
+            if info.get("events"):
+                event_steps.append(steps)
             steps += 1
             reward += float(r)
             success = bool(info.get("success", False))  # judged at the last step
@@ -283,15 +301,23 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
             overruns += clock.overruns
         video = None
         if video_dir and frames and frames[0] is not None:
-            video = _save_gif(frames, Path(video_dir) / f"{env_id or 'env'}_ep{i:03d}_seed{seed + i}.gif")
+            video = _save_gif(frames, Path(video_dir) / f"{env_id or 'env'}_ep{i:03d}_seed{seed_of[i]}.gif")
         sj = seam_stats(np.stack(acts) if acts else np.zeros((0, 1)), np.array(seams), np.array(held), scale)
+        stats = None
+        if analysis_alpha is not None:
+            from koopmanflow.analysis import episode_stats
+
+            ts = np.array(trace_steps, np.int64)
+            stats = episode_stats(np.array(trace_inv), np.array(trace_var),
+                                  np.stack([acts[k] for k in ts]) if len(ts) else np.zeros((0, 1)), event_steps,
+                                  float(analysis_alpha), steps=ts)
         seam_parts.append(sj)
-        results.append(EpisodeResult(index=i, seed=seed + i, success=success, steps=steps, reward=reward,
+        results.append(EpisodeResult(index=i, seed=seed_of[i], success=success, steps=steps, reward=reward,
                                      holds=ex.stats.holds - holds0, wall_s=time.perf_counter() - t0, video=video,
                                      ever_success=ever, actions_sha1=digest.hexdigest(), first_success_step=first,
                                      seams=sj["seam_n"], seam_jump=sj["seam_sum"] / max(1, sj["seam_n"]),
                                      within_jump=sj["within_sum"] / max(1, sj["within_n"]), max_jump=sj["max_jump"],
-                                     within_steps=sj["within_n"]))
+                                     within_steps=sj["within_n"], analysis=stats))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(success=f"{np.mean([r.success for r in results]):.0%}")
@@ -315,7 +341,17 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
                   "lead_steps_n": len(leads), "mean_lead_steps": float(np.mean(leads)) if leads else 0.0,
                   "max_lead_steps": int(max(leads)) if leads else 0} if realtime else None,
         rtt_samples=list(s.rtt_ms), infer_samples=list(s.infer_ms),
+        analysis=_pool_analysis(results),
     )
+
+
+def _pool_analysis(results: list[EpisodeResult]) -> dict | None:
+    stats = [r.analysis for r in results if r.analysis is not None]
+    if not stats:
+        return None
+    from koopmanflow.analysis import pool_stats
+
+    return pool_stats(stats)
 
 
 def merge_summaries(parts: list[dict], episodes: list[EpisodeResult], env_id: str) -> RunSummary:
@@ -348,5 +384,5 @@ def merge_summaries(parts: list[dict], episodes: list[EpisodeResult], env_id: st
         last_error=next((p["summary"]["last_error"] for p in reversed(parts) if p["summary"]["last_error"]), ""),
         seam_ratio=pool_seams(seam), max_jump=max((e.max_jump for e in episodes), default=0.0),
         mean_time_to_success=float(np.mean(firsts)) if firsts else None, realtime=realtime,
-        rtt_samples=rtt, infer_samples=inf, **sums)
+        rtt_samples=rtt, infer_samples=inf, analysis=_pool_analysis(episodes), **sums)
 

@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_ALPHA = 0.85
+from koopmanflow.analysis import (DEFAULT_ALPHA, energy_mask, event_indicator, naive_highpass_energy,  # noqa: F401
+                                  pearson)
 _SKIP_COLUMNS = ("rerun.controls.RowId", "log_time", "log_tick", "step")
 
 
@@ -124,59 +125,6 @@ def _value(v):
 
 
 # ---------------------------------------------------------------------------------------------- the numbers
-def energy_mask(amplitude: np.ndarray, alpha: float, n: int) -> np.ndarray:
-    """The policy's rule (policy/hkffn.py): bins by decreasing amplitude (ties: lower first) until they
-    hold ``alpha`` of the Parseval energy ``w_k amplitude_k^2``; ``n`` samples. Returns a bool mask."""
-    w = np.full(amplitude.shape[0], 2.0)
-    w[0] = 1.0
-    if n % 2 == 0:
-        w[-1] = 1.0
-    e = w * amplitude.astype(np.float64) ** 2
-    mask = np.zeros(amplitude.shape[0], bool)
-    total = float(e.sum())
-    if total <= 0:
-        mask[0] = True
-        return mask
-    acc = 0.0
-    for k in sorted(range(len(e)), key=lambda k: (-float(amplitude[k]), k)):
-        mask[k] = True
-        acc += float(e[k])
-        if acc >= alpha * total * (1 - 1e-9):
-            break
-    return mask
-
-
-def naive_highpass_energy(actions: np.ndarray, alpha: float) -> np.ndarray:
-    """Per step energy of the executed actions (L, A) after dropping the dominant (kept) RFFT bins."""
-    x = np.asarray(actions, np.float64)
-    L = x.shape[0]
-    F = np.fft.rfft(x, axis=0)
-    keep = energy_mask(np.abs(F).mean(axis=1), alpha, L)
-    F[keep] = 0
-    hp = np.fft.irfft(F, n=L, axis=0)
-    e = (hp ** 2).sum(axis=1)
-    # below float32 rounding of the input (relative amplitude ~1e-7): numerical noise, not signal
-    e[e <= 1e-12 * float((x ** 2).sum(axis=1).mean())] = 0.0
-    return e
-
-
-def event_indicator(steps: np.ndarray, event_steps, window: int = 2) -> np.ndarray:
-    """1.0 at steps within +-window of any event step, else 0.0."""
-    steps = np.asarray(steps)
-    ind = np.zeros(len(steps))
-    for e in event_steps:
-        ind[np.abs(steps - e) <= window] = 1.0
-    return ind
-
-
-def pearson(x: np.ndarray, y: np.ndarray) -> float | None:
-    """Pearson's r, or None when either side is constant (no events, or a flat signal)."""
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    if len(x) < 2 or np.std(x) == 0 or np.std(y) == 0:
-        return None
-    return float(np.corrcoef(x, y)[0, 1])
-
-
 @dataclass
 class Episode:
     recording: str

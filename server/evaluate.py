@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from koopmanflow.analysis import DEFAULT_ALPHA
 from koopmanflow.client.executor import add_execution_args
 
 BUNDLED_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "dexart-bucket-small"
@@ -126,71 +127,60 @@ def _open_source(where: dict):
     return InProcessSource(policy)
 
 
-_WORKER: dict = {}
-
-
-def _worker_init(where: dict, env_id: str, instances: str | None, run_kw: dict) -> None:
-    """A --workers process: its own env and chunk source, kept for every episode it runs."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import torch
-
-    torch.set_num_threads(int(where.get("threads") or 1))
-    from koopmanflow.client.runner import make_env
-
-    _WORKER.update(env=make_env(env_id, instances), source=_open_source(where), kw=run_kw)
-
-
-def _worker_episode(seed: int) -> dict:
-    """One episode in a --workers process (seeded by its env seed, as in the sequential run)."""
-    from dataclasses import asdict
-
-    from koopmanflow.client.runner import run_episodes
-
-    w = _WORKER
-    s = run_episodes(w["env"], w["source"], episodes=1, seed=seed, **w["kw"])
-    summary = {k: v for k, v in s.to_dict().items() if k != "per_episode"}
-    return {"episode": asdict(s.per_episode[0]), "summary": summary, "rtt_ms": list(s.rtt_samples),
-            "infer_ms": list(s.infer_samples), "metadata": w["source"].metadata}
-
-
-def _run_parallel(where: dict, env_id: str, instances: str | None, seeds: list[int], workers: int, run_kw: dict,
-                  progress: bool):
-    """The episodes in ``workers`` processes, each with its own env and source; the summary merged in
-    seed order, so it is the sequential run's (the same seeds, the same per-episode digests)."""
-    import multiprocessing as mp
+def _run_parallel(argv: list[str], seeds: list[int], workers: int, progress: bool):
+    """The episodes in ``workers`` kf-eval processes (``argv``: the run's flags; each adds ``--part`` and
+    every workers-th seed), each with its own env and source; their part files merged in seed order, so the
+    summary is the sequential run's (the same seeds, the same per-episode digests). Parts are JSON
+    files: nothing crosses between the processes but the command line and JSON."""
+    import tempfile
+    from types import SimpleNamespace
 
     from koopmanflow.client.runner import EpisodeResult, merge_summaries
 
-    ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no forked MuJoCo / OpenMP state
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(where, env_id, instances, run_kw)) as pool:
-        it = pool.imap(_worker_episode, seeds, chunksize=1)
-        bar = None
-        if progress:
-            try:
-                from tqdm import tqdm
-                bar = tqdm(total=len(seeds), desc=env_id, unit="ep")
-            except ImportError:
-                pass
-        parts = []
-        for r in it:
-            parts.append(r)
-            if bar is not None:
-                bar.update(1)
-        if bar is not None:
-            bar.close()
-    eps = []
-    for i, r in enumerate(parts):
-        e = dict(r["episode"])
-        e["index"] = i
-        eps.append(EpisodeResult(**e))
-    return merge_summaries(parts, eps, env_id), parts[0]["metadata"]
+    exe = str(Path(sys.executable).parent / "kf-eval")
+    with tempfile.TemporaryDirectory(prefix="kf-eval-") as tmp:
+        procs, paths = [], []
+        for w in range(workers):
+            mine = seeds[w::workers]
+            if not mine:
+                continue
+            path = Path(tmp) / f"part-{w}.json"
+            cmd = [exe, *argv, "--workers", "1", "--seed-list", ",".join(map(str, mine)), "--part", str(path),
+                   "--no-progress"]
+            env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+            procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env))
+            paths.append(path)
+        errors = []
+        for p in procs:
+            _, err = p.communicate()
+            if p.returncode != 0:
+                errors.append(err.strip().splitlines()[-1] if err.strip() else f"exit {p.returncode}")
+        if errors:
+            raise RuntimeError(f"a --workers process failed: {errors[0]}")
+        parts = [json.loads(path.read_text()) for path in paths]
+    by_seed = sorted((e for part in parts for e in part["episodes"]), key=lambda e: seeds.index(e["seed"]))
+    eps = [EpisodeResult(**{**e, "index": i}) for i, e in enumerate(by_seed)]
+    summary = merge_summaries(parts, eps, parts[0]["env"])
+    return summary, SimpleNamespace(**parts[0]["metadata"])
+
+
+def _write_part(path: str, summary, md) -> None:
+    """What a --workers process hands back (JSON): its episodes, its summary, the raw round trips."""
+    from dataclasses import asdict
+
+    write_json(path, {"env": summary.env, "episodes": [asdict(e) for e in summary.per_episode],
+                      "summary": {k: v for k, v in summary.to_dict().items() if k != "per_episode"},
+                      "rtt_ms": list(summary.rtt_samples), "infer_ms": list(summary.infer_samples),
+                      "metadata": {"name": md.name, "default_nfe": md.default_nfe,
+                                   "n_action_steps": md.n_action_steps}})
 
 
 def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: int | None = None,
              instances: str | None = None, seed: int = DEFAULT_SEED, video: str | None = None, serve: bool = False,
              threads: int = 1, max_steps: int | None = None, progress: bool = True, delay_steps: int = 0,
              blend: str = "replace", realtime: bool = False, control_hz: float | None = None, workers: int = 1,
-             connect: list[str] | None = None, key: str | None = None, mode: str = "peer") -> dict[str, Any]:
+             connect: list[str] | None = None, key: str | None = None, mode: str = "peer",
+             seed_list: list[int] | None = None, part: str | None = None) -> dict[str, Any]:
     """Run the episodes and return the result record (what ``--json`` writes).
 
     workers > 1: the episodes run in that many processes, each with its own env and its own copy of the
@@ -218,8 +208,15 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
                          "as kf-train writes)")
     server = None
     remote = serve or bool(connect)
+    alpha = None
+    if not connect:
+        try:
+            alpha = (json.loads((ckpt / "config.json").read_text()).get("model") or {}).get("alpha")
+        except (OSError, ValueError):
+            alpha = None
     run_kw = dict(nfe=nfe, env_id=env_id, max_steps=max_steps, timeout=5.0 if remote else 60.0,
-                  delay_steps=delay_steps, blend=blend, realtime=realtime, control_hz=control_hz)
+                  delay_steps=delay_steps, blend=blend, realtime=realtime, control_hz=control_hz,
+                  analysis_alpha=float(alpha) if alpha is not None else DEFAULT_ALPHA)
     t0 = time.perf_counter()
     try:
         if serve:
@@ -229,17 +226,29 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
             where = {"connect": list(connect), "key": key, "mode": mode}
         else:
             where = {"ckpt": str(ckpt), "nfe": nfe, "threads": threads}
+        seeds = list(seed_list) if seed_list else list(range(seed, seed + episodes))
         if workers > 1:
-            summary, md = _run_parallel(where, env_id, instances, list(range(seed, seed + episodes)), workers,
-                                        run_kw, progress)
+            argv = ["--env", env_id, "--threads", str(threads), "--delay-steps", str(delay_steps), "--blend", blend]
+            argv += ["--connect", *where["connect"], "--mode", where["mode"]] if "connect" in where else ["--ckpt", str(ckpt)]
+            if where.get("key"):
+                argv += ["--key", where["key"]]
+            for flag, val in (("--nfe", nfe), ("--instances", instances), ("--max-steps", max_steps),
+                              ("--control-hz", control_hz)):
+                if val is not None:
+                    argv += [flag, str(val)]
+            if realtime:
+                argv.append("--realtime")
+            summary, md = _run_parallel(argv, seeds, workers, progress)
         else:
             env = make_env(env_id, instances, render=bool(video))
             try:
                 source = _open_source(where)
                 try:
-                    summary = run_episodes(env, source, episodes=episodes, seed=seed, video_dir=video,
-                                           progress=progress, **run_kw)
+                    summary = run_episodes(env, source, seeds=seeds, video_dir=video, progress=progress, **run_kw)
                     md = source.metadata
+                    if part:
+                        _write_part(part, summary, md)
+                        return {}
                 finally:
                     if remote:
                         source.close()
@@ -255,7 +264,7 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
     per = [{"seed": r.seed, "success": r.success, "ever_success": r.ever_success, "length": r.steps,
             "return": r.reward, "actions_sha1": r.actions_sha1, "first_success_step": r.first_success_step,
             "holds": r.holds, "seams": r.seams, "seam_jump": r.seam_jump, "within_jump": r.within_jump,
-            "max_jump": r.max_jump} for r in summary.per_episode]
+            "max_jump": r.max_jump, "analysis": r.analysis} for r in summary.per_episode]
     n_ok = sum(p["success"] for p in per)
     return {
         "command": shlex.join(["kf-eval", *sys.argv[1:]]) if Path(sys.argv[0]).name == "kf-eval" else None,
@@ -274,6 +283,8 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
                       "blend": blend, "n_action_steps": md.n_action_steps, "seam_ratio": summary.seam_ratio,
                       "max_jump": summary.max_jump, "mean_time_to_success": summary.mean_time_to_success,
                       "late_steps": summary.late_steps, "dropped_steps": summary.dropped_steps},
+        "analysis": {**(summary.analysis or {}), "alpha": run_kw["analysis_alpha"], "window": 2,
+                     "definitions": "koopmanflow/analysis.py (the numbers kf-analyze reads from recordings)"},
         "per_episode": per,
     }
 
@@ -324,6 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--key", default=None, help="with --connect: '<prefix>/<policy>' (default: the one policy served)")
     ap.add_argument("--mode", choices=["peer", "client"], default="peer",
                     help="with --connect: the Zenoh mode (client for a kf-router)")
+    ap.add_argument("--seed-list", default=None, help=argparse.SUPPRESS)  # a --workers process: its seeds
+    ap.add_argument("--part", default=None, help=argparse.SUPPRESS)  # a --workers process: where its results go
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -337,7 +350,10 @@ def main(argv: list[str] | None = None) -> int:
                      video=a.video, serve=a.serve, threads=a.threads, max_steps=a.max_steps,
                      progress=not a.no_progress, delay_steps=a.delay_steps, blend=a.blend,
                      realtime=a.realtime, control_hz=a.control_hz, workers=a.workers, connect=a.connect,
-                     key=a.key, mode=a.mode)
+                     key=a.key, mode=a.mode, part=a.part,
+                     seed_list=[int(x) for x in a.seed_list.split(",")] if a.seed_list else None)
+        if a.part:
+            return 0
     except (ValueError, RuntimeError, KeyError) as e:
         print(f"kf-eval: error: {e}", file=sys.stderr)
         return 2
