@@ -32,7 +32,7 @@ from unittest import mock
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "experiments" / "README.md"]
 BIN = Path(sys.executable).parent
 CKPT = ROOT / "checkpoints" / "dexart-bucket-small"
 ENV = {**os.environ, "MUJOCO_GL": "egl", "RERUN_ANALYTICS": "false", "OMP_NUM_THREADS": "1",
