@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export RERUN_ANALYTICS ?= false
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv demo demo-train demo-policy test clean
+.PHONY: venv demo demo-train demo-policy test test-fast clean
 
 venv: $(STAMP)
 
@@ -35,6 +35,10 @@ demo-policy: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q --durations=15
+
+# The inner loop: everything but the slow tests (real processes, MuJoCo episodes, training; tests/conftest.py)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow" --durations=5
 
 clean:
 	rm -rf $(VENV) runs

@@ -70,7 +70,7 @@ class PolicyRuntime:
         for i, p in enumerate(prefixes):
             if p is None or len(p) == 0:
                 continue
-            a = np.asarray(p, np.float32)
+            a = np.array(p, np.float32)  # a copy: decoded arrays are read-only views on the message
             if a.ndim != 2 or a.shape[1] != A or a.shape[0] >= T:
                 raise ValueError(f"prefix {i} has shape {a.shape}, expected (k, {A}) with k < {T}")
             k = min(a.shape[0], self.rtc_max_delay)
