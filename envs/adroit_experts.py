@@ -89,6 +89,13 @@ def _rotate(p: np.ndarray, pivot: np.ndarray, axis: np.ndarray, angle: float) ->
 class DoorExpert:
     """Scripted door opener for a koopmanflow ``AdroitEnv("door")`` (see the module docstring)."""
 
+    RESET_DRAWS = 2  # uniform draws per reset (and none per act): see ``skip``
+
+    def skip(self, n: int) -> None:
+        """Advance the generator as ``n`` resets would, without touching the env (kf-collect --workers)."""
+        if n > 0:
+            self.rng.uniform(size=n * self.RESET_DRAWS)
+
     def __init__(self, env, seed: int = 0) -> None:
         u = env.unwrapped
         if getattr(u, "task", None) != "door":

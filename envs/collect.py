@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -117,6 +118,81 @@ def run_episode(env, expert, seed: int, image: bool, action_noise: float = 0.0,
     return {k: np.stack(v) for k, v in rows.items()}, success
 
 
+class _ParallelAttempts:
+    """Attempts run ahead by ``workers`` kf-collect processes (``--worker W``: attempts W, W + N, ...),
+    each with its own env and an expert that ``skip``s to attempt k's generator state, so attempt k is
+    the one a single process makes. Each attempt comes back as two files in a private folder: the
+    episode's arrays (``attempt-K.npz``, numpy only, read without pickle) and then ``attempt-K.json``
+    (its success); ``get(k)`` waits for them, in attempt order."""
+
+    def __init__(self, argv: list[str], cap: int, workers: int):
+        import subprocess
+        import tempfile
+
+        self.dir = Path(tempfile.mkdtemp(prefix="kf-collect-"))
+        self.procs = [subprocess.Popen([sys.executable, "-m", "koopmanflow.envs.collect", *argv, "--worker", str(w),
+                                        "--workers", str(workers), "--part-dir", str(self.dir), "--max-attempts",
+                                        str(cap), "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                       text=True)
+                      for w in range(workers)]
+        self.workers = workers
+
+    def get(self, k: int) -> tuple[dict[str, np.ndarray], bool]:
+        status = self.dir / f"attempt-{k}.json"
+        proc = self.procs[k % self.workers]
+        while not status.exists():
+            if proc.poll() is not None and not status.exists():
+                err = proc.stderr.read() if proc.stderr else ""
+                raise RuntimeError(f"kf-collect worker {k % self.workers} exited ({proc.returncode}) before attempt {k}: "
+                                   f"{err.strip().splitlines()[-1] if err.strip() else 'no message'}")
+            time.sleep(0.02)
+        ok = bool(json.loads(status.read_text())["ok"])
+        part = self.dir / f"attempt-{k}.npz"
+        with np.load(part, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+        part.unlink()
+        status.unlink()
+        return arrays, ok
+
+    def close(self) -> None:
+        import shutil
+
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(10)
+            except Exception:
+                p.kill()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def _worker(env_id: str, kwargs: dict, seed: int, cap: int, w: int, workers: int, out_dir: Path, image: bool,
+            action_noise: float, noise_dims: str | None) -> None:
+    """kf-collect --worker W: attempts W, W + N, ... < cap, each written as ``_ParallelAttempts`` reads it."""
+    from koopmanflow.envs.experts import make_expert
+    from koopmanflow.envs.registry import make_env
+
+    env = make_env(env_id, **kwargs)
+    try:
+        expert = make_expert(env_id, env, seed)
+        done = 0  # resets the expert's generator has seen
+        for k in range(w, cap, workers):
+            expert.skip(k - done)
+            arrays, ok = run_episode(env, expert, seed + k, image, action_noise, noise_dims)
+            done = k + 1
+            tmp = out_dir / f".attempt-{k}.npz"
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+            os.replace(tmp, out_dir / f"attempt-{k}.npz")
+            tmp = out_dir / f".attempt-{k}.json"
+            tmp.write_text(json.dumps({"ok": bool(ok), "steps": int(len(arrays["action"]))}))
+            os.replace(tmp, out_dir / f"attempt-{k}.json")  # last: the arrays are whole when this appears
+    finally:
+        env.close()
+
+
 def collect(
     env_id: str,
     episodes: int,
@@ -130,6 +206,7 @@ def collect(
     env_options: dict[str, Any] | None = None,
     action_noise: float = 0.0,
     noise_dims: str | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Roll the expert of ``env_id`` until ``episodes`` successes are stored in ``out`` (zarr).
 
@@ -137,6 +214,8 @@ def collect(
     successes so far are still written (with ``reached_cap`` true in the summary and the attrs);
     if there are none, nothing is written and a RuntimeError says so. ``env_options`` are extra
     constructor kwargs for the env (e.g. ``{"horizon": 100}``).
+    ``workers`` > 1: the attempts run in that many processes (``_ParallelAttempts``); the same attempts
+    are kept in the same order, so the dataset is the one a single process writes, array for array.
     """
     from tqdm import tqdm
 
@@ -158,7 +237,12 @@ def collect(
     if out.exists() and not overwrite:  # fail before minutes of work, not after
         raise FileExistsError(f"{out} already exists; pass --overwrite or choose another --out")
 
+    if int(workers) < 1:
+        raise ValueError(f"workers must be >= 1; got {workers}")
+    if int(workers) > 1 and env_options:
+        raise ValueError("env_options are not passed to --workers processes; collect with workers=1")
     env = make_env(env_id, **kwargs)
+    parallel = None
     try:
         parse_dims(noise_dims, env.action_space.shape[0])  # a bad --noise-dims fails before any episode
         expert = make_expert(env_id, env, seed)
@@ -175,8 +259,16 @@ def collect(
             attempts = successes = steps_total = 0
             t0 = time.perf_counter()
             bar = tqdm(total=episodes, desc=f"kf-collect {env_id}", unit="ep", disable=not progress, file=sys.stderr)
+            if int(workers) > 1:
+                argv = ["--env", env_id, "--episodes", str(episodes), "--out", str(out), "--seed", str(seed),
+                        "--instances", instances, "--action-noise", str(float(action_noise))]
+                argv += (["--image"] if image else []) + (["--noise-dims", noise_dims] if noise_dims else [])
+                parallel = _ParallelAttempts(argv, cap, int(workers))
             while successes < episodes and attempts < cap:
-                arrays, ok = run_episode(env, expert, seed + attempts, image, float(action_noise), noise_dims)
+                if parallel is not None:
+                    arrays, ok = parallel.get(attempts)
+                else:
+                    arrays, ok = run_episode(env, expert, seed + attempts, image, float(action_noise), noise_dims)
                 attempts += 1
                 steps_total += len(arrays["action"])
                 if ok:
@@ -207,6 +299,8 @@ def collect(
                 attrs["translation"] = spec()
             writer.commit(attrs)
     finally:
+        if parallel is not None:
+            parallel.close()
         env.close()
     return asdict(summary)
 
@@ -229,13 +323,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise-dims", default=None, metavar="A:B",
                    help="with --action-noise: perturb only action dimensions A..B-1 (default all)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="run the attempts in N processes; the dataset is the one one process writes (default 1)")
+    p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)  # a --workers process: its index
+    p.add_argument("--part-dir", default=None, help=argparse.SUPPRESS)  # a --workers process: where attempts go
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
+    if a.worker is not None:
+        _worker(a.env, env_kwargs(a.env, a.instances, a.image), a.seed, int(a.max_attempts), a.worker, a.workers,
+                Path(a.part_dir), a.image, a.action_noise, a.noise_dims)
+        return 0
     try:
         summary = collect(
             a.env, a.episodes, a.out, seed=a.seed, instances=a.instances, image=a.image,
             max_attempts=a.max_attempts, overwrite=a.overwrite, progress=not a.no_progress,
-            action_noise=a.action_noise, noise_dims=a.noise_dims,
+            action_noise=a.action_noise, noise_dims=a.noise_dims, workers=a.workers,
         )
     except (ValueError, FileExistsError, NotImplementedError, RuntimeError) as e:
         print(f"kf-collect: error: {e}", file=sys.stderr)

@@ -32,7 +32,18 @@ def _smooth(s: float) -> float:
 
 
 class _Scripted:
-    """Shared machinery: actuator lookup, finger postures, palm-point -> base-target mapping."""
+    """Shared machinery: actuator lookup, finger postures, palm-point -> base-target mapping.
+
+    ``RESET_DRAWS``: the uniform draws each ``reset`` takes from ``self.rng`` (and ``act`` takes none),
+    so that ``skip(n)`` puts the generator where n resets would (kf-collect --workers: attempt k of a
+    run in another process gets the parameters it gets in one process; tests/envs/test_collect.py)."""
+
+    RESET_DRAWS = 0
+
+    def skip(self, n: int) -> None:
+        """Advance the generator as ``n`` resets would, without touching the env."""
+        if n > 0 and self.RESET_DRAWS:
+            self.rng.uniform(size=n * self.RESET_DRAWS)
 
     def __init__(self, env, seed: int) -> None:
         self.env = env.unwrapped
@@ -96,6 +107,8 @@ class BucketExpert(_Scripted):
       on the wire instead of beyond it.
     The hook's hollow (where the wire should sit) is the palm-fixed point HOLLOW.
     """
+
+    RESET_DRAWS = 9
 
     HOLLOW = np.array([-0.011, 0.12, -0.024])  # palm -> inside of the curled fingers, world frame, hand unrotated
     TUCK = (-1.0, 0.0, -0.26, 0.52, 0.0)  # thumb THJ4..THJ0: tip raised above the palm, clear of the bail
@@ -208,6 +221,8 @@ class LidExpert(_Scripted):
     """Laptop and toilet: slide straight fingertips under the lid's front edge, sweep them along the
     lid's arc about its hinge up to a seeded final angle, then draw the hand back."""
 
+    RESET_DRAWS = 5
+
     def reset(self) -> None:
         r, env = self.rng, self.env
         self.t = 0
@@ -276,6 +291,8 @@ class LidExpert(_Scripted):
 class FaucetExpert(_Scripted):
     """Faucet: fingers bent down at the knuckles like a paddle, lowered beside the lever (on its -x
     side), then swept around the hinge axis so the little-finger side pushes the lever round."""
+
+    RESET_DRAWS = 4
 
     def reset(self) -> None:
         r, env = self.rng, self.env

@@ -54,6 +54,11 @@ class MetaWorldExpert:
     def reset(self) -> None:
         pass
 
+    def skip(self, n: int) -> None:
+        """Resets draw nothing here; act draws only with ``noise``, so attempts skipped then differ."""
+        if n > 0 and self.noise > 0:
+            raise ValueError("a MetaWorldExpert with action noise draws per step: its attempts cannot be skipped to")
+
     def act(self, obs: dict) -> np.ndarray:
         with warnings.catch_warnings():
             # MetaWorld warns on every call that its gains "may be too high"; the env clips.

@@ -194,3 +194,33 @@ def test_dart_on_every_dimension_keeps_the_stored_action_clean(env_id):
     assert idle.any() and not idle.all()
     np.testing.assert_array_equal(noisy["action"][:, idle], clean["action"][:, idle])
     assert not np.allclose(noisy["state"], clean["state"])  # the noise did move the hand
+
+
+@pytest.mark.parametrize("env_id", ["dexart-bucket", "dexart-laptop", "dexart-faucet", "adroit-door"])
+def test_an_expert_skips_to_attempt_k_as_k_resets_would(env_id):
+    from koopmanflow.envs.experts import make_expert
+    from koopmanflow.envs.registry import make_env
+
+    env = make_env(env_id)
+    try:
+        a = make_expert(env_id, env, 7)
+        for k in range(3):
+            env.reset(seed=100 + k)
+            a.reset()
+        b = make_expert(env_id, env, 7)
+        b.skip(3)
+        assert a.rng.bit_generator.state == b.rng.bit_generator.state
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("env_id,n", [("dexart-laptop", 2), ("metaworld-reach", 3)])
+def test_workers_write_the_dataset_one_process_writes(tmp_path, env_id, n):
+    a, b = tmp_path / "one.zarr", tmp_path / "two.zarr"
+    sa = collect(env_id, n, a, seed=21, progress=False)
+    sb = collect(env_id, n, b, seed=21, progress=False, workers=2)
+    assert (sa["attempts"], sa["episodes"], sa["steps_stored"]) == (sb["attempts"], sb["episodes"], sb["steps_stored"])
+    ra, rb = zarr.open_group(str(a), mode="r"), zarr.open_group(str(b), mode="r")
+    for name in ("data/state", "data/action", "data/point_cloud", "meta/episode_ends"):
+        x, y = ra[name][:], rb[name][:]
+        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
