@@ -31,6 +31,7 @@ from koopmanflow.protocol import (BAD_REQUEST, BAD_SHAPE, INTERNAL, NON_FINITE_O
                                   ProtocolError, ReloadReply, ReloadRequest, decode_request, encode, encode_stats,
                                   new_replica_id, unpackb)
 from koopmanflow.protocol.messages import BASE_VERSION
+from koopmanflow.cliargs import arg
 from koopmanflow.protocol.policy import request_limit
 
 from .stats import ServerStats
@@ -46,39 +47,48 @@ def _checkpoint_of(meta: PolicyMetadata) -> str:
     return str(meta.extra.get("checkpoint", ""))
 
 
+def parse_delay(text: str) -> tuple[float, float]:
+    """'MEAN[:JITTER]' in ms -> (mean, jitter) (kf-serve --inject-delay-ms)."""
+    mean, _, jitter = text.partition(":")
+    try:
+        out = (float(mean), float(jitter or 0))
+    except ValueError:
+        raise ValueError(f"--inject-delay-ms takes MEAN[:JITTER] in milliseconds, e.g. 50 or 50:10, got {text!r}") from None
+    if not 0 <= out[1] <= out[0]:
+        raise ValueError(f"--inject-delay-ms takes MEAN[:JITTER] with 0 <= JITTER <= MEAN, got {text!r}")
+    return out
+
+
 @dataclass
 class ServerConfig:
-    """What one replica serves under which keys.
+    """What one replica serves under which keys, and how it queues. Every field made with ``arg`` is
+    also a kf-serve flag of the same name (koopmanflow/cliargs.py): an option is declared here once.
+    ``limits``: the decoder's limits; ``limits.max_message_bytes`` None means the policy's own
+    (``request_limit``: twice its observation bytes plus 64 KiB); a larger request is answered
+    `too_large` from the callback, before it is queued (kf-serve sets it from --max-message-bytes)."""
 
-    name: the policy's key chunk (default: the policy's metadata name).
-    max_batch: most requests run in one forward pass (1 turns batching off).
-    max_queue: queued requests beyond which new ones are refused with `overloaded`.
-    max_queue_bytes: queued request bytes beyond which new ones are refused with `overloaded`.
-    limits: the decoder's limits; ``limits.max_message_bytes`` None means the policy's own
-        (``request_limit``: twice its observation bytes plus 64 KiB). A larger request is answered
-        `too_large` from the callback, before it is queued.
-    busy_poll: the worker polls its queue (yielding the CPU between polls) instead of sleeping on it,
-        so a request does not wait for the worker to be woken; it keeps a core busy even when idle.
-    admin_token: with a token (and a ``loader`` given to the server), ``<prefix>/<policy>/admin/<replica>``
-        takes reload requests that carry it; None: no admin key is declared.
-    """
-
-    prefix: str = "kf"
-    name: str | None = None
-    replica: str | None = None
-    max_batch: int = DEFAULT_MAX_BATCH
-    max_queue: int = 256
-    max_queue_bytes: int = 64 * 1024 * 1024
+    prefix: str = arg("kf", help="key prefix: the policy is served under <prefix>/<name>/...")
+    name: str | None = arg(None, help="policy key chunk (default: the checkpoint's name)")
+    replica: str | None = arg(None, help="replica id (default: random)")
+    max_batch: int = arg(DEFAULT_MAX_BATCH, help="most queued requests run in one forward pass (1 turns batching off)")
+    max_queue: int = arg(256, help="queued requests beyond which it answers overloaded")
+    max_queue_bytes: int = arg(64 * 1024 * 1024, metavar="N",
+                               help="queued request bytes beyond which it answers overloaded (default 64 MiB)")
     limits: Limits | None = None
-    busy_poll: bool = False
-    admin_token: str | None = None
-    max_obs_age_ms: float | None = None
-    """refuse (``stale_obs``) a request whose observation would be older than this when its chunk goes
-    out: the request's own ``obs_age_ms`` (protocol 2) plus the time it spent here. A request that gives
-    no age (protocol 1) is served as before."""
-    inject_delay_ms: tuple[float, float] | None = None
-    """a test aid, never for a real robot: (mean, jitter) ms added to every batch's inference (uniform in
-    mean +- jitter), to measure a client under a slow policy (kf-serve --inject-delay-ms MEAN[:JITTER])."""
+    busy_poll: bool = arg(False, help="the worker polls for requests instead of sleeping on its queue: lower latency, "
+                                      "one core kept busy even when idle (pair with kf-client --busy-poll; for "
+                                      "servers with cores to spare)")
+    admin_token: str | None = arg(None, env="KF_ADMIN_TOKEN", metavar="TOKEN",
+                                  help="accept reload requests carrying this token on <prefix>/<policy>/admin/<replica> "
+                                       "(default: $KF_ADMIN_TOKEN; none: no admin key). SIGHUP reloads --ckpt either way")
+    max_obs_age_ms: float | None = arg(None, metavar="MS",
+                                       help="refuse, with error code stale_obs, a request whose observation would be "
+                                            "older than this when its chunk goes out (its sent age plus the time here; "
+                                            "protocol-1 clients send no age and are served as before). Default: no limit")
+    inject_delay_ms: tuple[float, float] | None = arg(None, parse=parse_delay, metavar="MEAN[:JITTER]",
+                                                      help="TEST AID, never on a robot: add MEAN +- JITTER ms "
+                                                           "(uniform) to every inference, to measure a client's "
+                                                           "real-time execution against a slow policy (docs/deploy.md)")
 
     def __post_init__(self):
         if self.max_batch < 1:
@@ -93,18 +103,6 @@ class ServerConfig:
             mean, jitter = self.inject_delay_ms
             if not 0 <= jitter <= mean:
                 raise ValueError(f"inject_delay_ms must be MEAN[:JITTER] with 0 <= JITTER <= MEAN, got {mean}:{jitter}")
-
-
-def parse_delay(text: str) -> tuple[float, float]:
-    """'MEAN[:JITTER]' in ms -> (mean, jitter) (kf-serve --inject-delay-ms)."""
-    mean, _, jitter = text.partition(":")
-    try:
-        out = (float(mean), float(jitter or 0))
-    except ValueError:
-        raise ValueError(f"--inject-delay-ms takes MEAN[:JITTER] in milliseconds, e.g. 50 or 50:10, got {text!r}") from None
-    if not 0 <= out[1] <= out[0]:
-        raise ValueError(f"--inject-delay-ms takes MEAN[:JITTER] with 0 <= JITTER <= MEAN, got {text!r}")
-    return out
 
 
 class PolicyServer:

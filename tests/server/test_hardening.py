@@ -215,3 +215,32 @@ def test_no_shared_memory_segment_per_session(serve_dummy, client_session):
     items = dict(TransportSettings(listen=[ep]).json5_items())
     assert items["transport/shared_memory/enabled"] == "false"
     assert dict(TransportSettings(listen=[ep], shared_memory=True).json5_items())["transport/shared_memory/enabled"] == "true"
+
+
+def test_a_kf_serve_option_is_one_declaration():
+    """A field added with cliargs.arg (to ServeArgs or to its ServerConfig section) is a flag: in --help,
+    parsed, built into the config; no parser line, no copy in main."""
+    import dataclasses
+
+    from koopmanflow.cliargs import arg, build
+    from koopmanflow.server.policy_server import ServerConfig
+    from koopmanflow.server.serve import build_parser
+
+    @dataclasses.dataclass
+    class MoreServer(ServerConfig):
+        warm_iters: int = arg(3, help="warm-up passes before serving (a test field)")
+
+    @dataclasses.dataclass
+    class MoreArgs(ServeArgs):
+        server: MoreServer = dataclasses.field(default_factory=MoreServer)
+        canary: str = arg("off", help="a test-only option, to see it reach --help")
+
+    ap = build_parser(MoreArgs)
+    text = ap.format_help()
+    assert "--canary" in text and "a test-only option" in text and "--warm-iters" in text
+    args = build(MoreArgs, ap.parse_args(["--ckpt", "x", "--canary", "on", "--warm-iters", "5", "--max-batch", "4",
+                                          "--inject-delay-ms", "20:5", "--listen", "tcp/127.0.0.1:1"]))
+    assert args.canary == "on" and args.server.warm_iters == 5 and args.server.max_batch == 4
+    assert args.server.inject_delay_ms == (20.0, 5.0) and args.listen == ["tcp/127.0.0.1:1"]
+    plain = build(ServeArgs, build_parser().parse_args(["--ckpt", "x"]))
+    assert plain.server == ServerConfig() and plain.device == "cpu" and plain.listen is None

@@ -24,6 +24,7 @@ from koopmanflow.protocol.session import open_session  # noqa: E402
 from koopmanflow.policy.runtime import make_random_checkpoint  # noqa: E402
 from koopmanflow.protocol import TransportSettings  # noqa: E402
 from koopmanflow.server.local_policy import checkpoint_id  # noqa: E402
+from koopmanflow.server.policy_server import ServerConfig  # noqa: E402
 from koopmanflow.server.serve import ServeArgs, serve  # noqa: E402
 
 SPEC = {"agent_pos": {"shape": [5], "dtype": "float32"}}
@@ -45,7 +46,7 @@ def running(tmp_path):
     other = _ckpt(tmp_path / "other", 2, spec={"agent_pos": {"shape": [6], "dtype": "float32"}})
     ep = f"tcp/127.0.0.1:{free_port()}"
     stop, ready, hup, box = threading.Event(), threading.Event(), threading.Event(), {}
-    args = ServeArgs(ckpt=str(a), listen=[ep], threads=1, admin_token=TOKEN, max_batch=4)
+    args = ServeArgs(ckpt=str(a), listen=[ep], threads=1, server=ServerConfig(admin_token=TOKEN, max_batch=4))
     th = threading.Thread(target=lambda: box.update(final=serve(args, stop, on_ready=lambda s: (box.update(srv=s),
                                                                                                 ready.set()), reload=hup)))
     th.start()
