@@ -51,6 +51,8 @@ from typing import Mapping
 
 import numpy as np
 
+from koopmanflow.cliargs import add_arguments, arg
+
 from .chunk import Chunk, ChunkSource
 
 log = logging.getLogger("koopmanflow.client")
@@ -283,18 +285,26 @@ class ChunkExecutor:
                 self._queue[s] = (w_old * old + w_new * new).astype(np.float32)
 
 
+@dataclass
+class ExecutionArgs:
+    """How chunks are executed: kf-client's and kf-eval's flags, declared once (koopmanflow/cliargs.py)."""
+
+    delay_steps: int = arg(0, metavar="D",
+                           help="deterministic inference delay: the chunk asked at step t is usable from step t + D, "
+                                "and the old chunk runs meanwhile (reproducible evaluation under latency; default 0: "
+                                "the env waits)")
+    blend: str = arg("replace", choices=BLENDS,
+                     help="how a new chunk joins the queued actions on the steps both cover: replace (default), "
+                          "LeRobot's weighted_average (0.3 old / 0.7 new), average, conservative (0.7 / 0.3), "
+                          "ACT's temporal_ensemble (weights exp(-0.01 i)), or rtc (the request carries the committed "
+                          "actions, which a policy trained with model.rtc_max_delay continues)")
+    realtime: bool = arg(False, help="the env steps at a fixed rate on this machine's clock whether or not a chunk "
+                                     "has arrived (the arm keeps moving while the server thinks); requests leave "
+                                     "early by the measured delay")
+    control_hz: float | None = arg(None, metavar="HZ", help="the control rate of --realtime (default: the env's own, "
+                                                            "1 / dt)")
+
+
 def add_execution_args(ap) -> None:
-    """kf-client's and kf-eval's flags for how chunks are executed (one definition for both)."""
-    ap.add_argument("--delay-steps", type=int, default=0, metavar="D",
-                    help="deterministic inference delay: the chunk asked at step t is usable from step t + D, and the "
-                         "old chunk runs meanwhile (reproducible evaluation under latency; default 0: the env waits)")
-    ap.add_argument("--blend", choices=BLENDS, default="replace",
-                    help="how a new chunk joins the queued actions on the steps both cover: replace (default), "
-                         "LeRobot's weighted_average (0.3 old / 0.7 new), average, conservative (0.7 / 0.3), or "
-                         "ACT's temporal_ensemble (weights exp(-0.01 i)), or rtc (the request carries the committed "
-                         "actions, which a policy trained with model.rtc_max_delay continues)")
-    ap.add_argument("--realtime", action="store_true",
-                    help="the env steps at a fixed rate on this machine's clock whether or not a chunk has arrived "
-                         "(the arm keeps moving while the server thinks); requests leave early by the measured delay")
-    ap.add_argument("--control-hz", type=float, default=None, metavar="HZ",
-                    help="the control rate of --realtime (default: the env's own, 1 / dt)")
+    """kf-client's and kf-eval's flags for how chunks are executed (ExecutionArgs)."""
+    add_arguments(ap, ExecutionArgs)

@@ -105,3 +105,20 @@ def test_seam_stats_split_the_jumps_at_seams_from_those_inside_chunks():
     s2 = seam_stats(a, seams, held, np.array([2.0]))
     assert s2["within_n"] == 2 and s2["seam_n"] == 1
     assert pool_seams([{"seam_sum": 0, "seam_n": 0, "within_sum": 1, "within_n": 1}]) is None  # no seam: no ratio
+
+
+def test_a_kf_client_option_is_one_declaration():
+    import dataclasses
+
+    from koopmanflow.client.cli import ClientArgs, build_parser
+    from koopmanflow.cliargs import arg, build
+
+    @dataclasses.dataclass
+    class More(ClientArgs):
+        canary: float = arg(0.5, help="a test-only option, to see it reach --help")
+
+    ap = build_parser(More)
+    assert "--canary" in ap.format_help() and "a test-only option" in ap.format_help()
+    a = build(More, ap.parse_args(["--env", "dexart-bucket", "--canary", "2", "--delay-steps", "2", "--blend", "rtc"]))
+    assert a.canary == 2.0 and a.execution.delay_steps == 2 and a.execution.blend == "rtc"
+    assert a.connect == ["tcp/127.0.0.1:7447"] and a.no_progress is False  # the defaults as before
