@@ -207,12 +207,13 @@ class TrainConfig:
     """exact rearrangements of the training step (the same values and gradients up to float rounding):
     selected-point backward in the point-cloud encoder, value-last cross-attention, the teacher's two
     evaluations in one batched call, fused AdamW. false: the plain computation (for checking)."""
-    compile: bool = False
+    compile: bool | str = False
     """torch.compile the encoders and the velocity field of the student and the EMA teacher for the
-    training step (validation and checkpoints stay eager; `small` turns it on). It costs a compile at
-    start and once more when the frequency mask freezes (about 100 s on 2 cores the first time, less
-    from inductor's cache) and pays from about 1500 steps. Where the compiler fails, training goes on
-    eagerly with a warning."""
+    training step (validation and checkpoints stay eager). true | false | auto (`small`): compile when
+    the run's steps pay for it, from COMPILE_AUTO_STEPS["cold"] (3000) steps with an empty compile
+    cache and ["warm"] (500) with a warm one (kf-train's own cache; measured: results/compile_cache.json,
+    results/bench_train.json). A compile happens at start and once more when the frequency mask
+    freezes. Where the compiler fails, training goes on eagerly with a warning."""
 
     def validate(self) -> "TrainConfig":
         if not 0.0 <= self.r_ct < 1.0:
@@ -237,7 +238,14 @@ class TrainConfig:
             raise ConfigError(f"shift_aug must be >= 0 (metres), got {self.shift_aug}")
         if self.batch_size < 2:
             raise ConfigError(f"batch_size must be >= 2, got {self.batch_size}")
+        if self.compile not in (True, False, "auto"):
+            raise ConfigError(f"compile must be true, false or auto, got {self.compile!r}")
         return self
+
+
+COMPILE_AUTO_STEPS = {"cold": 3000, "warm": 500}
+"""train.compile=auto compiles from this many steps: a compile costs ~190-210 s cold and ~30 s warm on
+2 cores, and saves ~0.062 s of the ~0.22 s eager step of `small` at batch 128 (results/compile_cache.json)."""
 
 
 @dataclass
@@ -262,7 +270,7 @@ def _preset(name: str) -> Preset:
             # 2000 x 128 it doubles it, 0.00092 against 0.00042, and each of its terms alone costs as
             # much; results/diag_fit_gap.json); ``--set train.use_decoupled=true`` for the paper's
             # lambda_dec = 0.5, which the ``paper`` preset keeps
-            TrainConfig(batch_size=128, steps=2500, lr=5e-4, warmup_steps=100, ckpt_every=250, compile=True,
+            TrainConfig(batch_size=128, steps=2500, lr=5e-4, warmup_steps=100, ckpt_every=250, compile="auto",
                         use_decoupled=False),
         )
     if name == "small-h16":
@@ -349,7 +357,8 @@ class Experiment:
     doc: str = ""
 
 
-_T4 = ("model.alpha=0.8",)  # at T = 4 the mask needs alpha 0.8 to leave the variant branch a bin (docs/model.md)
+_T4 = ("model.alpha=0.8", "train.compile=true")  # at T = 4 the mask needs alpha 0.8 to leave the variant branch a
+# bin (docs/model.md); the recipes compiled, as they ran (train.compile=auto would decide by the steps)
 _DEXART = (*_T4, "train.state_noise=0.15")  # dexart's absolute base targets (docs/training.md)
 _DEXART_DATA = "kf-collect --env {task} --episodes 100 --out data/{task}.zarr --seed 1000"
 _MW_DATA = "kf-collect --env {task} --episodes 10 --out data/{short}.zarr --seed 1000"

@@ -30,7 +30,7 @@ import torch.nn as nn
 from torch.profiler import record_function
 
 from .checkpoint import CheckpointError, load_train_state, read_train_meta, save_checkpoint, save_train_state
-from .config import EXPERIMENTS, ConfigError, Preset, get_experiment, get_preset, model_config_from_dict, override, to_dict
+from .config import COMPILE_AUTO_STEPS, EXPERIMENTS, ConfigError, Preset, get_experiment, get_preset, model_config_from_dict, override, to_dict
 from .dataset import DatasetError, SequenceSampler, load_replay_buffers, shift_batch, split_episodes
 from .ema import EMA
 from .hkffn import mask_line
@@ -107,6 +107,18 @@ def compile_cache_dir(model_cfg: dict, train_cfg: dict, obs_spec: dict, action_d
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     root = Path(os.environ.get("KF_COMPILE_CACHE") or Path.home() / ".cache" / "koopmanflow" / "compile")
     return root / digest
+
+
+def decide_compile(setting, steps_left: int, warm: bool) -> tuple[bool, str]:
+    """(compile?, why) for ``train.compile``: true / false as given; auto: when the steps left reach
+    COMPILE_AUTO_STEPS of the cache's state (a compile costs more than it saves below that)."""
+    if setting != "auto":
+        return bool(setting), f"train.compile={str(bool(setting)).lower()}"
+    need = COMPILE_AUTO_STEPS["warm" if warm else "cold"]
+    state = "warm" if warm else "cold"
+    if steps_left >= need:
+        return True, f"auto: {steps_left} steps >= {need} with a {state} compile cache"
+    return False, f"auto: {steps_left} steps < {need} with a {state} compile cache (eager is quicker)"
 
 
 def use_compile_cache(path: Path) -> bool:
@@ -397,12 +409,16 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         g.setdefault("initial_lr", tc.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(tc.warmup_steps, tc.steps), last_epoch=start - 1)
 
-    compile_info = None
+    compile_info, compiled = None, False
     if tc.compile:
         cache = compile_cache_dir(run_cfg["model"], run_cfg["train"], d.obs_spec, d.buf.action_dim)
-        compile_info = {"cache_dir": str(cache), "warm": use_compile_cache(cache)}
+        warm = use_compile_cache(cache)
+        compiled, why = decide_compile(tc.compile, tc.steps - start, warm)
+        compile_info = {"setting": tc.compile, "compiled": compiled, "why": why, "cache_dir": str(cache), "warm": warm}
         history["compile"] = compile_info
-    loss_mod: nn.Module = LossModule(model, compiled=tc.compile)
+        if rank == 0:
+            print(f"kf-train: compile {'on' if compiled else 'off'}: {why}", file=sys.stderr)
+    loss_mod: nn.Module = LossModule(model, compiled=compiled)
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
         loss_mod = DDP(loss_mod)
@@ -449,7 +465,7 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
         for k, v in {"loss": float(total.detach()), **parts}.items():
             acc[k] = acc.get(k, 0.0) + v
         n_acc += 1
-        if step == start and compile_info is not None:  # the first step pays the compile (and so the cache)
+        if step == start and compiled:  # the first step pays the compile (and so the cache)
             compile_info["first_step_s"] = round(time.time() - t0, 2)
         if (step + 1) % tc.log_every == 0 or step + 1 == tc.steps:
             rec = {"step": step + 1, **{k: v / n_acc for k, v in acc.items()}, "grad_norm": float(grad_norm),

@@ -236,3 +236,19 @@ def test_the_bundled_checkpoint_carries_its_recipe_and_the_experiment_starts_fro
         train(data, "tiny", tmp_path / "x", experiment="dexart-bucket-small")
     with pytest.raises(ConfigError, match="unknown experiment"):
         train(data, None, tmp_path / "y", experiment="nope")
+
+
+def test_compile_auto_decides_by_the_steps_and_the_cache():
+    from koopmanflow.policy.config import COMPILE_AUTO_STEPS, ConfigError, get_preset
+    from koopmanflow.policy.train import decide_compile
+
+    assert get_preset("small").train.compile == "auto"
+    cold, warm = COMPILE_AUTO_STEPS["cold"], COMPILE_AUTO_STEPS["warm"]
+    assert decide_compile("auto", cold, warm=False)[0] and not decide_compile("auto", cold - 1, warm=False)[0]
+    assert decide_compile("auto", warm, warm=True)[0] and not decide_compile("auto", warm - 1, warm=True)[0]
+    assert decide_compile(True, 1, warm=False) == (True, "train.compile=true")
+    assert decide_compile(False, 10**6, warm=True)[0] is False
+    with pytest.raises(ConfigError, match="compile must be"):
+        p = get_preset("tiny")
+        p.train.compile = "sometimes"
+        p.train.validate()
