@@ -387,6 +387,20 @@ def _experiments() -> dict[str, Experiment]:
     for v, (cfg, extra) in ablations.items():
         out.append(Experiment(f"ablation-{v}", cfg, (*_T4, *extra), None, "",
                               "an ablation of scripts/ablations.sh (the task's ladder budget: --steps)"))
+    # T = 16, 8 executed (issue-tracked recipe: the paper's horizon for RoboTwin, 8 of 16 executed so that
+    # delays up to 8 steps leave every chunk its part): the readouts that make K_loc predict, against cfm
+    h16 = {"koopmanflow": ("small-h16", ()), "forecast": ("small-h16", ("model.dmd_step=forecast",)),
+           "rank2": ("small-h16", ("model.dmd_rank=2",)), "cfm": ("small-h16:cfm", ())}
+    for v, (cfg, extra) in h16.items():
+        for task, data, sets in (("dexart-bucket", _DEXART_DATA.format(task="dexart-bucket"), ("train.state_noise=0.15",)),
+                                 ("metaworld-hammer", _MW_DATA.format(task="metaworld-hammer", short="hammer"), ()),
+                                 ("metaworld-dial-turn", _MW_DATA.format(task="metaworld-dial-turn", short="dial-turn"), ())):
+            steps = 4000 if task.startswith("dexart") else 1500
+            out.append(Experiment(f"h16-{task}-{v}", cfg, ("model.n_action_steps=8", "train.num_threads=1", *sets, *extra),
+                                  steps, data, "the T = 16 table (docs/benchmarks.md)"))
+    out.append(Experiment("bucket-rtc", "small", (*_DEXART, "train.num_threads=1", "model.rtc_max_delay=2"), 4000,
+                          _DEXART_DATA.format(task="dexart-bucket"),
+                          "dexart-bucket trained for real-time chunking (prefixes up to 2 of 4 steps): the latency sweep's rtc cells"))
     return {e.name: e for e in out}
 
 

@@ -95,7 +95,7 @@ def test_the_seed_table_has_a_laptop_column_only_where_a_laptop_cell_has_two_see
 
 
 def test_the_ladder_scripts_parse():
-    for s in ("scripts/ladder.sh", "scripts/ablations.sh"):
+    for s in ("scripts/ladder.sh", "scripts/ablations.sh", "scripts/bucket_claim.sh", "scripts/cells.sh"):
         assert subprocess.run(["bash", "-n", str(ROOT / s)]).returncode == 0, s
 
 

@@ -252,3 +252,16 @@ def test_compile_auto_decides_by_the_steps_and_the_cache():
         p = get_preset("tiny")
         p.train.compile = "sometimes"
         p.train.validate()
+
+
+def test_every_named_experiment_resolves_to_a_valid_config():
+    from koopmanflow.policy.config import EXPERIMENTS
+    from koopmanflow.policy.train import _preset, resolve_experiment
+
+    assert {"dexart-bucket-small", "bucket-claim-koopmanflow", "h16-dexart-bucket-forecast", "bucket-rtc"} <= set(EXPERIMENTS)
+    for name, exp in EXPERIMENTS.items():
+        p = _preset(*resolve_experiment(name, None, None, None), None, None)  # validates model and train
+        assert exp.doc and p.train.steps > 0, name
+    h16 = _preset(*resolve_experiment("h16-metaworld-hammer-rank2", None, None, None), None, None)
+    assert (h16.model.horizon, h16.model.n_action_steps, h16.model.dmd_rank) == (16, 8, 2)
+    assert _preset(*resolve_experiment("bucket-rtc", None, None, None), None, None).model.rtc_max_delay == 2

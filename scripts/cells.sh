@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Train and evaluate named experiments (policy/config.py EXPERIMENTS; `kf-train --help` lists them), one
+# cell per EXPERIMENT@TASK@SEED, the way the ladder does: every demonstration trains (the paper's
+# counts: 100 for dexart, 10 otherwise, from seed 1000; held-out ones from seed 5000 measure the fit),
+# the run's last checkpoint is evaluated by kf-eval on 50 episodes from seed 100000 (dexart: seen and
+# unseen instances). Runs in runs/<GROUP>/<cell>, results in results/<GROUP>/<cell>[-seen|-unseen].json.
+# Resumable: a finished stage is skipped, a cut training run continues; two lanes may run at once
+# (cells are locked), each with one training thread.
+#   GROUP=h16 CELLS="h16-dexart-bucket-koopmanflow@dexart-bucket@0 h16-metaworld-hammer-cfm@metaworld-hammer@0" scripts/cells.sh
+set -euo pipefail
+BIN=${BIN:-.venv/bin}
+export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false OMP_NUM_THREADS=1
+GROUP=${GROUP:?set GROUP, the folder under runs/ and results/}
+CELLS=${CELLS:?set CELLS, e.g. "h16-dexart-bucket-cfm@dexart-bucket@0"}
+EPISODES=${EPISODES:-50}
+WORKERS=${WORKERS:-1}
+NICE=${NICE:-nice -n 10}
+# shellcheck source=scripts/lib.sh
+source "$(dirname "$0")/lib.sh"  # stage
+mkdir -p data "runs/$GROUP" "results/$GROUP"
+
+demos() { case "$1" in dexart-*) echo "${2:-100}" ;; *) echo "${3:-10}" ;; esac; }
+collect() {  # collect TASK: its demonstrations and held-out ones, once (a lock for two lanes)
+  local task=$1 data=data/${1#metaworld-}.zarr val=data/${1#metaworld-}-val.zarr
+  while ! mkdir "data/.$task.lock" 2>/dev/null; do sleep 10; done
+  [ -d "$data" ] || stage "collect $task" $NICE "$BIN/kf-collect" --env "$task" --episodes "$(demos "$task")" \
+    --out "$data" --seed 1000 --no-progress --workers 2
+  [ -d "$val" ] || stage "collect $task (held out)" $NICE "$BIN/kf-collect" --env "$task" \
+    --episodes "$(demos "$task" 10 5)" --out "$val" --seed 5000 --no-progress
+  rmdir "data/.$task.lock"
+}
+
+for cell in $CELLS; do
+  IFS=@ read -r exp task seed <<< "$cell"
+  name=$exp-seed$seed run=runs/$GROUP/$exp-seed$seed
+  collect "$task"
+  if ! mkdir "$run.lock" 2>/dev/null; then echo "== skip $name: another lane holds it"; continue; fi
+  trap 'rmdir "$run.lock" 2>/dev/null || true' EXIT
+  if [ ! -f "$run/done" ]; then
+    stage "train $name" $NICE "$BIN/kf-train" --data "data/${task#metaworld-}.zarr" \
+      --val-data "data/${task#metaworld-}-val.zarr" --experiment "$exp" --seed "$seed" --name "$task" \
+      --out "$run" --no-progress
+    touch "$run/done"
+  fi
+  insts=""; case "$task" in dexart-*) insts="seen unseen" ;; esac
+  for inst in ${insts:-none}; do
+    out=results/$GROUP/$name.json iflag=()
+    [ "$inst" = none ] || { out=results/$GROUP/$name-$inst.json; iflag=(--instances "$inst"); }
+    [ -f "$out" ] || stage "eval $name $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$task" \
+      --episodes "$EPISODES" "${iflag[@]}" --workers "$WORKERS" --json "$out" --no-progress
+  done
+  rmdir "$run.lock"
+done
+echo "cells: lane done (results/$GROUP/)"
