@@ -36,6 +36,7 @@ def test_transport_settings():
 
 
 def test_the_idle_link_config_sets_the_lease_on_a_session():
+    import json
     from pathlib import Path
 
     from koopmanflow.protocol import TransportSettings
@@ -43,4 +44,5 @@ def test_the_idle_link_config_sets_the_lease_on_a_session():
 
     f = Path(__file__).resolve().parents[2] / "docs" / "zenoh" / "idle-link.json5"
     cfg = zenoh_config(TransportSettings(connect=["tcp/127.0.0.1:7447"], listen=[], config_file=str(f)))
-    assert cfg.get_json("transport/link/tx/lease") == 2000 and cfg.get_json("transport/link/tx/keep_alive") == 4
+    assert json.loads(cfg.get_json("transport/link/tx/lease")) == 2000
+    assert json.loads(cfg.get_json("transport/link/tx/keep_alive")) == 4
