@@ -24,9 +24,11 @@ _MISSING = dataclasses.MISSING
 
 def arg(default: Any = _MISSING, *, help: str, flag: str | None = None, metavar: str | None = None,
         choices: tuple | list | None = None, parse: Callable[[str], Any] | None = None, env: str | None = None,
-        default_factory: Callable[[], Any] | Any = _MISSING) -> Any:
-    """A dataclass field that is also a command-line flag (see the module docstring)."""
-    meta = {"cli": {"help": help, "flag": flag, "metavar": metavar, "choices": choices, "parse": parse, "env": env}}
+        default_factory: Callable[[], Any] | Any = _MISSING, repeat: bool = False) -> Any:
+    """A dataclass field that is also a command-line flag (see the module docstring). ``repeat``: a
+    ``list[str]`` flag given once per value (``--set A --set B``) instead of several values after one."""
+    meta = {"cli": {"help": help, "flag": flag, "metavar": metavar, "choices": choices, "parse": parse, "env": env,
+                    "repeat": repeat}}
     if default_factory is not _MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -65,7 +67,11 @@ def add_arguments(ap: argparse.ArgumentParser, cls) -> None:
                 kw["type"] = str
             elif origin in (list, tuple):
                 (item,) = typing.get_args(tp)[:1] or (str,)
-                kw.update(nargs="+", type=item)
+                if cli.get("repeat"):
+                    kw.update(action="append", type=item)
+                    default = None  # argparse appends to its default: start from none, build() gives the field's
+                else:
+                    kw.update(nargs="+", type=item)
             else:
                 kw["type"] = tp
             kw["default"] = default
@@ -94,7 +100,7 @@ def build(cls, ns: argparse.Namespace):
         cli = f.metadata.get("cli") or {}
         if cli.get("parse") and isinstance(v, str):
             v = cli["parse"](v)
-        if v is None and f.default is _MISSING and f.default_factory is not _MISSING:
+        if v is None and f.default_factory is not _MISSING:
             v = f.default_factory()
         kw[f.name] = v
     return cls(**kw)

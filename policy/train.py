@@ -29,6 +29,8 @@ import torch
 import torch.nn as nn
 from torch.profiler import record_function
 
+from koopmanflow.cliargs import add_arguments, arg, build
+
 from .checkpoint import CheckpointError, load_train_state, read_train_meta, save_checkpoint, save_train_state
 from .config import COMPILE_AUTO_STEPS, EXPERIMENTS, ConfigError, Preset, get_experiment, get_preset, model_config_from_dict, override, to_dict
 from .dataset import DatasetError, SequenceSampler, load_replay_buffers, shift_batch, split_episodes
@@ -376,7 +378,8 @@ def _freeze_masks(model, alpha_warn: bool) -> None:
                   "lower model.alpha, set model.min_variant_bins or use a longer horizon", file=sys.stderr)
 
 
-def train(data: str | Path | list, config: str, out: str | Path, steps: int | None = None, batch_size: int | None = None,
+def train(data: str | Path | list, config: str | None, out: str | Path, *, steps: int | None = None,
+          batch_size: int | None = None,
           seed: int | None = None, device: str = "cpu", overrides: list[str] | None = None, name: str | None = None,
           obs_keys: list[str] | None = None, progress: bool = True, keep_every: int = 0,
           val_data: str | Path | list | None = None, experiment: str | None = None) -> dict[str, Any]:
@@ -485,39 +488,49 @@ def train(data: str | Path | list, config: str, out: str | Path, steps: int | No
     return history
 
 
-def build_parser() -> argparse.ArgumentParser:
+@dataclass
+class TrainArgs:
+    """Everything kf-train takes (``kf-train --help``): each field is its flag, declared once
+    (koopmanflow/cliargs.py). ``--steps``, ``--batch-size`` and ``--seed`` are short for ``--set
+    train.steps=N`` and so on."""
+
+    data: list[str] = arg(help="zarr replay buffer(s) (DP3/ManiFlow layout), e.g. from kf-collect; several are "
+                               "combined")
+    out: str = arg(help="run directory (resumed if it holds train_state/)")
+    config: str | None = arg(None, help="tiny | small | small-h16 | paper, optionally :fm | :cfm | :mlp_readout "
+                                        "(default small)")
+    experiment: str | None = arg(None, metavar="NAME",
+                                 help="a named recipe (its preset, --set overrides and steps; yours go on top): "
+                                      + ", ".join(sorted(EXPERIMENTS)))
+    steps: int | None = arg(None, help="total optimizer steps (default: the config's)")
+    batch_size: int | None = arg(None, help="samples per step (default: the config's)")
+    seed: int | None = arg(None, help="training seed (default: the config's, 0)")
+    device: str = arg("cpu", help="cpu | cuda | cuda:N")
+    name: str | None = arg(None, help="policy name served by kf-serve (default: the run directory's name)")
+    obs_keys: list[str] | None = arg(None, help="observation keys to use (default: all in the dataset)")
+    overrides: list[str] = arg(default_factory=list, flag="--set", metavar="KEY=VALUE", repeat=True,
+                               help="override a config field, e.g. model.alpha=0.9 train.r_ct=0.25 (repeatable)")
+    keep_every: int = arg(0, metavar="N", help="also keep the EMA checkpoint of every N-th step as ckpt-<step>/ "
+                                               "(N a multiple of train.ckpt_every; default 0: only the latest, ckpt/)")
+    val_data: list[str] | None = arg(None, metavar="DATA",
+                                     help="demonstrations of the same env to measure the held-out error on; every "
+                                          "episode of --data then trains (default: hold out train.val_fraction of "
+                                          "--data's episodes)")
+    no_progress: bool = arg(False, help="no progress bar")
+
+
+def build_parser(cls=None) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kf-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True, nargs="+",
-                    help="zarr replay buffer(s) (DP3/ManiFlow layout), e.g. from kf-collect; several are combined")
-    ap.add_argument("--config", default=None,
-                    help="tiny | small | small-h16 | paper, optionally :fm | :cfm | :mlp_readout (default small)")
-    ap.add_argument("--experiment", default=None, metavar="NAME",
-                    help="a named recipe (its preset, --set overrides and steps; yours go on top): "
-                         + ", ".join(sorted(EXPERIMENTS)))
-    ap.add_argument("--out", required=True, help="run directory (resumed if it holds train_state/)")
-    ap.add_argument("--steps", type=int, help="total optimizer steps (default: the config's)")
-    ap.add_argument("--batch-size", type=int)
-    ap.add_argument("--seed", type=int)
-    ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
-    ap.add_argument("--name", help="policy name served by kf-serve (default: the run directory's name)")
-    ap.add_argument("--obs-keys", nargs="+", help="observation keys to use (default: all in the dataset)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config field, e.g. model.alpha=0.9 train.r_ct=0.25 (repeatable)")
-    ap.add_argument("--keep-every", type=int, default=0, metavar="N",
-                    help="also keep the EMA checkpoint of every N-th step as ckpt-<step>/ (N a multiple of "
-                         "train.ckpt_every; default 0: only the latest, ckpt/)")
-    ap.add_argument("--val-data", nargs="+", metavar="DATA",
-                    help="demonstrations of the same env to measure the held-out error on; every episode of "
-                         "--data then trains (default: hold out train.val_fraction of --data's episodes)")
-    ap.add_argument("--no-progress", action="store_true")
+    add_arguments(ap, cls or TrainArgs)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    a = build(TrainArgs, build_parser().parse_args(argv))
     try:
-        h = train(a.data, a.config, a.out, a.steps, a.batch_size, a.seed, a.device, a.set, a.name, a.obs_keys,
-                  progress=not a.no_progress, keep_every=a.keep_every, val_data=a.val_data, experiment=a.experiment)
+        h = train(a.data, a.config, a.out, steps=a.steps, batch_size=a.batch_size, seed=a.seed, device=a.device,
+                  overrides=a.overrides, name=a.name, obs_keys=a.obs_keys, progress=not a.no_progress,
+                  keep_every=a.keep_every, val_data=a.val_data, experiment=a.experiment)
     except (ConfigError, CheckpointError, ValueError) as e:
         print(f"kf-train: error: {e}", file=sys.stderr)
         return 2

@@ -265,3 +265,21 @@ def test_every_named_experiment_resolves_to_a_valid_config():
     h16 = _preset(*resolve_experiment("h16-metaworld-hammer-rank2", None, None, None), None, None)
     assert (h16.model.horizon, h16.model.n_action_steps, h16.model.dmd_rank) == (16, 8, 2)
     assert _preset(*resolve_experiment("bucket-rtc", None, None, None), None, None).model.rtc_max_delay == 2
+
+
+def test_a_kf_train_option_is_one_declaration():
+    import dataclasses
+
+    from koopmanflow.cliargs import arg, build
+    from koopmanflow.policy.train import TrainArgs, build_parser
+
+    @dataclasses.dataclass
+    class More(TrainArgs):
+        canary: int = arg(7, help="a test-only option, to see it reach --help")
+
+    ap = build_parser(More)
+    assert "--canary" in ap.format_help()
+    a = build(More, ap.parse_args(["--data", "a.zarr", "b.zarr", "--out", "r", "--set", "model.alpha=0.8",
+                                   "--set", "train.seed=3", "--canary", "9"]))
+    assert a.canary == 9 and a.data == ["a.zarr", "b.zarr"] and a.overrides == ["model.alpha=0.8", "train.seed=3"]
+    assert build(TrainArgs, build_parser().parse_args(["--data", "a", "--out", "r"])).overrides == []
