@@ -57,9 +57,11 @@ def _cell(path: Path) -> dict | None:
     n = len(d["episodes"]) if isinstance(d.get("episodes"), list) else int(d.get("episodes", 0))
     ck = d.get("checkpoint") or {}
     tr = ck.get("training") or {}
+    an = d.get("analysis") or {}
     return {"file": str(path), "successes": int(d["successes"]), "episodes": n, "success_pct": round(100 * d["success_rate"], 1),
             "nfe": d.get("nfe"), "steps": tr.get("steps"), "val_mse_nfe1": tr.get("val_mse_nfe1"),
-            "seed": tr.get("seed"), "mask": mask_text(ck)}
+            "seed": tr.get("seed"), "mask": mask_text(ck), "corr_v_var": an.get("corr_v_var"),
+            "corr_naive_highpass": an.get("corr_naive_highpass")}
 
 
 def mask_text(ck: dict) -> str | None:
@@ -203,6 +205,15 @@ def markdown_claim(bc: dict) -> str:
         c0 = row["cells"].get("seed0 seen") or next(iter(row["cells"].values()))
         lines.append(f"| {label} | " + " | ".join(_fmt(row["cells"].get(c)) if c in row["cells"] else "" for c in cols)
                      + f" | {row['successes']}/{row['episodes']} = {row['pooled_pct']:g} | {c0['mask'] or '-'} |")
+    corr = [(label, c, row["cells"][c]) for label, row in {**bc["methods"], **bc["beside"]}.items()
+            for c in cols if c in row["cells"] and row["cells"][c].get("corr_naive_highpass") is not None]
+    if corr:
+        lines += ["", "v_var's correlation with the env's events against the naive high-pass's (kf-eval's analysis; "
+                      "the paper: 0.228 against 0.038):", "", "| method | cell | v_var | naive high-pass |",
+                  "| --- | --- | --- | --- |"]
+        for label, c, cell in corr:
+            v_var = "-" if cell["corr_v_var"] is None else f"{cell['corr_v_var']:.3f}"
+            lines.append(f"| {label} | {c} | {v_var} | {cell['corr_naive_highpass']:.3f} |")
     v = bc.get("verdict")
     lines += ["", "Verdict: " + ("not yet (both methods need all six cells)" if v is None else
                                  f"gap {v['gap_points']:+.1f} points (SE {v['se_points']:.1f}): **{v['verdict']}** "
