@@ -51,7 +51,7 @@ from typing import Mapping
 
 import numpy as np
 
-from koopmanflow.cliargs import add_arguments, arg
+from koopmanflow.cliargs import arg
 
 from .chunk import Chunk, ChunkSource
 
@@ -303,8 +303,3 @@ class ExecutionArgs:
                                      "early by the measured delay")
     control_hz: float | None = arg(None, metavar="HZ", help="the control rate of --realtime (default: the env's own, "
                                                             "1 / dt)")
-
-
-def add_execution_args(ap) -> None:
-    """kf-client's and kf-eval's flags for how chunks are executed (ExecutionArgs)."""
-    add_arguments(ap, ExecutionArgs)

@@ -23,6 +23,7 @@ length, return, a digest of the executed actions).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shlex
@@ -32,11 +33,13 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from koopmanflow.analysis import DEFAULT_ALPHA
-from koopmanflow.client.executor import add_execution_args
+from koopmanflow.cliargs import add_arguments, arg, build
+from koopmanflow.client.executor import ExecutionArgs
 
 BUNDLED_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "dexart-bucket-small"
 """The checkpoint kf-eval and `make demo` use when none is named (in the source tree)."""
@@ -306,53 +309,58 @@ def write_json(path: str | Path, obj: Any) -> None:
     os.replace(tmp, p)
 
 
-def build_parser() -> argparse.ArgumentParser:
+@dataclass
+class EvalArgs:
+    """Everything kf-eval takes (``kf-eval --help``): each ``arg`` field is its flag, declared once
+    (koopmanflow/cliargs.py); how chunks are executed is the ExecutionArgs section kf-client shares."""
+
+    env: str = arg(help="env id, e.g. dexart-bucket, dexart-laptop, metaworld-drawer-open")
+    ckpt: str | None = arg(None, metavar="DIR",
+                           help=f"checkpoint or kf-train run directory (default: the bundled {BUNDLED_CKPT.name})")
+    episodes: int = arg(50, help="episodes to run")
+    nfe: int | None = arg(None, help="function evaluations per chunk (default: the checkpoint's)")
+    instances: str | None = arg(None, choices=("seen", "unseen"), help="dexart object instances (default: seen)")
+    seed: int = arg(DEFAULT_SEED, help=f"seed of the first episode, then seed+1, ... (default {DEFAULT_SEED}, far "
+                                       "from kf-collect's)")
+    json: str | None = arg(None, metavar="PATH", help="write the result record here")
+    video: str | None = arg(None, metavar="DIR", help="one GIF per episode")
+    serve: bool = arg(False, help="start kf-serve on a free 127.0.0.1 port and run the episodes through Zenoh")
+    threads: int = arg(1, help="torch CPU threads of the policy (default 1)")
+    max_steps: int | None = arg(None, help="cut every episode after this many steps (quick checks; success is then "
+                                           "judged there)")
+    execution: ExecutionArgs = field(default_factory=ExecutionArgs)
+    workers: int = arg(1, metavar="N", help="run the episodes in N processes, each with its own env and policy copy "
+                                            "(or a client of --serve's kf-serve, or of --connect); the same episodes "
+                                            "as one process (default 1)")
+    connect: list[str] | None = arg(None, metavar="ENDPOINT",
+                                    help="evaluate the policy served at this Zenoh endpoint (a kf-serve, or a "
+                                         "kf-router that replicas on other hosts share) instead of a checkpoint here")
+    key: str | None = arg(None, help="with --connect: '<prefix>/<policy>' (default: the one policy served)")
+    mode: str = arg("peer", choices=("peer", "client"), help="with --connect: the Zenoh mode (client for a kf-router)")
+    no_progress: bool = arg(False, help="no progress bar")
+
+
+def build_parser(cls=None) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kf-eval", description="Closed-loop success of a checkpoint on an env "
                                  "(the client's runner and executor, the policy in process or served).")
-    ap.add_argument("--ckpt", default=None, metavar="DIR",
-                    help=f"checkpoint or kf-train run directory (default: the bundled {BUNDLED_CKPT.name})")
-    ap.add_argument("--env", required=True, help="env id, e.g. dexart-bucket, dexart-laptop, metaworld-drawer-open")
-    ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--nfe", type=int, default=None, help="function evaluations per chunk (default: the checkpoint's)")
-    ap.add_argument("--instances", choices=["seen", "unseen"], default=None,
-                    help="dexart object instances (default: seen)")
-    ap.add_argument("--seed", type=int, default=DEFAULT_SEED,
-                    help=f"seed of the first episode, then seed+1, ... (default {DEFAULT_SEED}, far from kf-collect's)")
-    ap.add_argument("--json", default=None, metavar="PATH", help="write the result record here")
-    ap.add_argument("--video", default=None, metavar="DIR", help="one GIF per episode")
-    ap.add_argument("--serve", action="store_true",
-                    help="start kf-serve on a free 127.0.0.1 port and run the episodes through Zenoh")
-    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads of the policy (default 1)")
-    ap.add_argument("--max-steps", type=int, default=None,
-                    help="cut every episode after this many steps (quick checks; success is then judged there)")
-    add_execution_args(ap)
-    ap.add_argument("--workers", type=int, default=1, metavar="N",
-                    help="run the episodes in N processes, each with its own env and policy copy (or a client of "
-                         "--serve's kf-serve, or of --connect); the same episodes as one process (default 1)")
-    ap.add_argument("--connect", nargs="+", default=None, metavar="ENDPOINT",
-                    help="evaluate the policy served at this Zenoh endpoint (a kf-serve, or a kf-router that "
-                         "replicas on other hosts share) instead of a checkpoint here")
-    ap.add_argument("--key", default=None, help="with --connect: '<prefix>/<policy>' (default: the one policy served)")
-    ap.add_argument("--mode", choices=["peer", "client"], default="peer",
-                    help="with --connect: the Zenoh mode (client for a kf-router)")
+    add_arguments(ap, cls or EvalArgs)
     ap.add_argument("--seed-list", default=None, help=argparse.SUPPRESS)  # a --workers process: its seeds
     ap.add_argument("--part", default=None, help=argparse.SUPPRESS)  # a --workers process: where its results go
-    ap.add_argument("--no-progress", action="store_true")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    ns = build_parser().parse_args(argv)
+    a = build(EvalArgs, ns)
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("RERUN_ANALYTICS", "false")
     try:
         r = evaluate(a.ckpt, a.env, episodes=a.episodes, nfe=a.nfe, instances=a.instances, seed=a.seed,
                      video=a.video, serve=a.serve, threads=a.threads, max_steps=a.max_steps,
-                     progress=not a.no_progress, delay_steps=a.delay_steps, blend=a.blend,
-                     realtime=a.realtime, control_hz=a.control_hz, workers=a.workers, connect=a.connect,
-                     key=a.key, mode=a.mode, part=a.part,
-                     seed_list=[int(x) for x in a.seed_list.split(",")] if a.seed_list else None)
-        if a.part:
+                     progress=not a.no_progress, workers=a.workers, connect=a.connect, key=a.key, mode=a.mode,
+                     part=ns.part, seed_list=[int(x) for x in ns.seed_list.split(",")] if ns.seed_list else None,
+                     **dataclasses.asdict(a.execution))
+        if ns.part:
             return 0
     except (ValueError, RuntimeError, KeyError) as e:
         print(f"kf-eval: error: {e}", file=sys.stderr)
