@@ -3,15 +3,10 @@
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 
 
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from koopmanflow.protocol.transport import free_port  # noqa: E402,F401 (the one helper, re-exported)
 
 
 def stop(proc: subprocess.Popen, timeout: float = 30.0, sig: int = signal.SIGTERM) -> None:

@@ -49,6 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
+from koopmanflow.protocol.transport import free_port
+
 S, P, A = 33, 512, 26  # state dim, points, action dim (the scale of the measurements)
 RAW_KEY = "bench/raw"
 GAP_KEY = "bench/raw_gap"
@@ -257,12 +259,6 @@ def raw_rtt_ms(querier, payload: bytes) -> float:
     for r in querier.get(payload=payload):
         r.ok.payload.to_bytes()
     return (time.perf_counter() - t) * 1e3
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class OpenpiWsClient:

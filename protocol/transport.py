@@ -14,6 +14,15 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """where kf-serve and kf-router listen and kf-client, kf-reload connect unless told otherwise."""
 
 
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on ``host`` now (tests, benches and kf-eval --serve bind loopback servers on one)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]
+
+
 def add_transport_args(ap, *, listen: bool = False, connect: bool = False, mode: bool = False,
                        connect_help: str | None = None) -> None:
     """The Zenoh flags of the commands, declared once: --listen / --connect / --mode where the command

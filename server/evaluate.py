@@ -28,7 +28,6 @@ import json
 import os
 import shlex
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -40,16 +39,11 @@ from typing import Any
 from koopmanflow.analysis import DEFAULT_ALPHA
 from koopmanflow.cliargs import add_arguments, arg, build
 from koopmanflow.client.executor import ExecutionArgs
+from koopmanflow.protocol.transport import free_port
 
 BUNDLED_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "dexart-bucket-small"
 """The checkpoint kf-eval and `make demo` use when none is named (in the source tree)."""
 DEFAULT_SEED = 100_000
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _check_instances(env_id: str, instances: str | None) -> None:

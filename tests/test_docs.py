@@ -21,7 +21,6 @@ import argparse
 import os
 import re
 import shlex
-import socket
 import subprocess
 import sys
 import threading
@@ -67,10 +66,7 @@ PY_BLOCKS = [pytest.param(doc, line, text, id=f"{_rel(doc)}:{line}")
              for doc in DOCS for line, text in code_blocks(doc, "python")]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from koopmanflow.protocol.transport import free_port as _free_port  # noqa: E402
 
 
 @pytest.fixture(scope="module")

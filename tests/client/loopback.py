@@ -1,12 +1,6 @@
 """Free loopback endpoints for tests (a module with a unique name, importable from any test file)."""
 
-import socket
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from koopmanflow.protocol.transport import free_port
 
 
 def endpoint() -> str:
