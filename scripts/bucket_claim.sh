@@ -21,15 +21,20 @@ data=data/dexart-bucket.zarr val=data/dexart-bucket-val.zarr
 source "$(dirname "$0")/lib.sh"  # stage
 mkdir -p data "$runs" "$results"
 
-if mkdir data/.collect-bucket.lock 2>/dev/null; then  # one lane collects, the other waits for it
-  [ -d "$data" ] || stage "collect dexart-bucket" $NICE "$BIN/kf-collect" --env dexart-bucket --episodes 100 \
-    --out "$data" --seed 1000
-  [ -d "$val" ] || stage "collect dexart-bucket (held out)" $NICE "$BIN/kf-collect" --env dexart-bucket \
-    --episodes 10 --out "$val" --seed 5000
-  touch data/.collect-bucket.done
-else
-  while [ ! -f data/.collect-bucket.done ]; do sleep 10; done
-fi
+lock=data/.collect-bucket.lock  # one lane collects, the other waits; a lock whose lane is gone is stale
+while [ ! -d "$data" ] || [ ! -d "$val" ]; do
+  if stale_lock "$lock"; then rm -rf "$lock"; fi
+  if mkdir "$lock" 2>/dev/null; then
+    echo $$ > "$lock/pid"
+    [ -d "$data" ] || stage "collect dexart-bucket" $NICE "$BIN/kf-collect" --env dexart-bucket --episodes 100 \
+      --out "$data" --seed 1000 --workers 2
+    [ -d "$val" ] || stage "collect dexart-bucket (held out)" $NICE "$BIN/kf-collect" --env dexart-bucket \
+      --episodes 10 --out "$val" --seed 5000
+    rm -rf "$lock"
+  else
+    sleep 10
+  fi
+done
 
 for cell in $CELLS; do
   method=${cell%-seed*} seed=${cell##*-seed}
@@ -40,8 +45,10 @@ for cell in $CELLS; do
     *) cfg=small:$method ;;
   esac
   run=$runs/$cell
+  if stale_lock "$run.lock"; then rm -rf "$run.lock"; fi  # a lane that was stopped (the session ended)
   if ! mkdir "$run.lock" 2>/dev/null; then echo "== skip $cell: another lane holds it"; continue; fi
-  trap 'rmdir "$run.lock" 2>/dev/null || true' EXIT
+  echo $$ > "$run.lock/pid"
+  trap 'rm -rf "$run.lock"' EXIT
   if [ ! -f "$run/done" ]; then
     stage "train $cell" $NICE "$BIN/kf-train" --data "$data" --val-data "$val" --config "$cfg" --steps "$STEPS" \
       "${sets[@]}" --seed "$seed" --name dexart-bucket --out "$run" --no-progress
@@ -52,6 +59,6 @@ for cell in $CELLS; do
     [ -f "$out" ] || stage "eval $cell $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env dexart-bucket \
       --episodes "$EPISODES" --instances "$inst" --json "$out" --no-progress
   done
-  rmdir "$run.lock"
+  rm -rf "$run.lock"
 done
 echo "bucket claim: lane done ($results/)"
