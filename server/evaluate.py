@@ -124,7 +124,7 @@ def _open_source(where: dict):
     return InProcessSource(policy)
 
 
-def _run_parallel(argv: list[str], seeds: list[int], workers: int, progress: bool):
+def _run_parallel(argv: list[str], seeds: list[int], workers: int):
     """The episodes in ``workers`` kf-eval processes (``argv``: the run's flags; each adds ``--part`` and
     every workers-th seed), each with its own env and source; their part files merged in seed order, so the
     summary is the sequential run's (the same seeds, the same per-episode digests). Parts are JSON
@@ -235,7 +235,7 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
                     argv += [flag, str(val)]
             if realtime:
                 argv.append("--realtime")
-            summary, md = _run_parallel(argv, seeds, workers, progress)
+            summary, md = _run_parallel(argv, seeds, workers)
         else:
             env = make_env(env_id, instances, render=bool(video))
             try:

@@ -4,18 +4,12 @@ and an observation older than max_obs_age never gets an ok reply (server side an
 import numpy as np
 import pytest
 from dummy_server import DummyPolicy, dummy_obs
+from test_server_errors import query
 
 from koopmanflow.client import PolicyClient, PolicyError
 from koopmanflow.protocol import (SUPPORTED_VERSIONS, ActReply, ActRequest, ErrorReply, Meta, TransportSettings,
-                                  decode_reply, encode, packb)
+                                  encode, packb)
 from koopmanflow.protocol.messages import decode_meta
-
-
-def query(session, key, payload: bytes, timeout=3.0):
-    replies = list(session.get(key, payload=payload, timeout=timeout))
-    assert len(replies) == 1, replies
-    r = replies[0]
-    return decode_reply((r.ok or r.err).payload.to_bytes())
 
 
 def test_a_version_1_request_is_answered_in_version_1(serve_dummy, client_session):
