@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export RERUN_ANALYTICS ?= false
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv demo demo-train demo-policy test test-fast clean
+.PHONY: venv demo demo-train demo-policy test test-fast reliability clean
 
 venv: $(STAMP)
 
@@ -39,6 +39,14 @@ test: $(STAMP)
 # The inner loop: everything but the slow tests (real processes, MuJoCo episodes, training; tests/conftest.py)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow" --durations=5
+
+# The reliability suite against real processes on loopback (tests/reliability/; each script runs alone too,
+# with its own flags): 100k fuzzed requests to kf-serve, a replica killed under load behind kf-router,
+# an idle link and a dead server. Writes results/reliability/{fuzz,soak,keepalive}.json (about 25 min).
+reliability: $(STAMP)
+	$(BIN)/python -m tests.reliability.fuzz
+	$(BIN)/python -m tests.reliability.soak
+	$(BIN)/python -m tests.reliability.keepalive
 
 clean:
 	rm -rf $(VENV) runs

@@ -6,7 +6,7 @@ rendering + point cloud) and the whole loop (expert included), and counts succes
 ``--smoke-metaworld`` also builds every one of the 50 MetaWorld ids, resets it and steps its
 expert 20 times (what tests/envs/test_registry.py leaves out for time).
 
-    python bench/envs.py [--episodes 3] [--smoke-metaworld] [--out results/bench_envs.json]
+    python bench/envs.py [--episodes 3] [--smoke-metaworld] [--out results/bench/envs.json]
 """
 from __future__ import annotations
 
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=3, help="expert episodes per env (default 3)")
     p.add_argument("--smoke-metaworld", action="store_true", help="also build and step all 50 MetaWorld ids")
-    p.add_argument("--out", default="results/bench_envs.json")
+    p.add_argument("--out", default="results/bench/envs.json")
     a = p.parse_args(argv)
 
     ids = []

@@ -3,7 +3,7 @@
     python bench/latency_sweep.py --ckpt dexart-bucket=checkpoints/dexart-bucket-small \\
         [--rtc-ckpt dexart-bucket=runs/bucket-rtc] [--delays 0 1 2 3] \\
         [--strategies replace weighted_average temporal_ensemble rtc] [--episodes 50] [--workers 2] \\
-        [--wallclock-ms 0 50 100 --control-hz 20] [--out results/latency_sweep.json]
+        [--wallclock-ms 0 50 100 --control-hz 20] [--out results/bench/latency_sweep.json]
 
 Cells, each kf-eval's own run (server/evaluate.py) on 50 episodes from seed 100000:
 - deterministic delays (``--delay-steps d``, the Kinetix protocol: the chunk asked at step t is usable
@@ -29,8 +29,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _proc import free_port, stop  # noqa: E402
+from koopmanflow.procs import stop  # noqa: E402
+from koopmanflow.protocol.transport import free_port  # noqa: E402
 
 
 def _pairs(items: list[str], flag: str) -> dict[str, str]:
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--wallclock-ms", type=float, nargs="*", default=[])
     ap.add_argument("--control-hz", type=float, default=20.0)
-    ap.add_argument("--out", default="results/latency_sweep.json")
+    ap.add_argument("--out", default="results/bench/latency_sweep.json")
     ap.add_argument("--png", default=None)
     a = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")

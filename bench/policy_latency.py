@@ -6,7 +6,7 @@ Per config, in one run (round-robin over the variants, medians, so machine noise
 alike; in each round a variant gets one untimed call, then timed ones, so it runs warm as a server would):
   koopmanflow NFE 1, the same backbone without HKFFN (cfm) at NFE 1, fm at NFE 10;
   localized DMD over the chunk in the push-through Gram form vs. the naive d x d closed form.
-Writes results/bench_policy.json with hkffn_overhead_ratio, speedup_vs_fm10, dmd_gram_speedup per config.
+Writes results/bench/policy.json with hkffn_overhead_ratio, speedup_vs_fm10, dmd_gram_speedup per config.
 With --runs N the whole measurement repeats N times back to back: every run is kept (with the machine's
 load average before and after it, since this VM is shared), and the headline figures are the run with the
 median speedup_vs_fm10.
@@ -104,7 +104,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, nargs="+", default=[2],
                     help="torch threads: one number for every config, or one per config")
     ap.add_argument("--runs", type=int, default=1, help="repeat the whole measurement, keep every run")
-    ap.add_argument("--out", default="results/bench_policy.json")
+    ap.add_argument("--out", default="results/bench/policy.json")
     a = ap.parse_args()
     def per_config(flag: str, vals: list[int]) -> dict[str, int]:
         if len(vals) not in (1, len(a.configs)):

@@ -465,7 +465,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="small", help="model preset")
     ap.add_argument("--threads", type=int, default=1, help="torch threads in the server (0: torch's default)")
     ap.add_argument("--low-latency", action="store_true")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_serving.json"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench" / "serving.json"))
     ap.add_argument("--ckpt")
     ap.add_argument("--listen")
     ap.add_argument("--rerun-dir")

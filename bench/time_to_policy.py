@@ -1,7 +1,7 @@
 """Time to a working policy: one MetaWorld task from nothing (collect, train, evaluate), cold and warm.
 
     python bench/time_to_policy.py [--task metaworld-drawer-open] [--steps 1500] [--episodes 50]
-                                   [--workers 2] [--train-threads 2] [--out results/time_to_policy.json]
+                                   [--workers 2] [--train-threads 2] [--out results/bench/time_to_policy.json]
 
 Each pass runs the three stages as a user types them, each a subprocess timed from outside:
 - ``kf-collect --env TASK --episodes 10 --seed 1000`` (the ladder's demonstrations),
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--train-threads", type=int, default=2)
-    ap.add_argument("--out", default="results/time_to_policy.json")
+    ap.add_argument("--out", default="results/bench/time_to_policy.json")
     a = ap.parse_args(argv)
     res = {"command": " ".join(["python", "bench/time_to_policy.py", *(argv if argv is not None else sys.argv[1:])]),
            "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(),

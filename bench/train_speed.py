@@ -1,7 +1,7 @@
 """Training throughput of kf-train (samples/s): the plain computation against kf-train's default, and where a step goes.
 
     python bench/train_speed.py [--config small] [--steps 20] [--rounds 3] [--threads 2]
-                                [--quality-data data/laptop.zarr --quality-steps 300] [--out results/bench_train.json]
+                                [--quality-data data/laptop.zarr --quality-steps 300] [--out results/bench/train.json]
 
 For each batch shape (dexart-bucket: 30-d state, 2 x 512 points, 30-d action; MetaWorld: 9-d state,
 2 x 512 points, 4-d action; batch 128, `small`), one optimiser step is kf-train's own ``train_step``
@@ -68,7 +68,7 @@ def synthetic_buffer(state_dim: int, action_dim: int, episodes: int = 100, lengt
 
 # (shortcuts, compile, L_decoupled on). "filed" is the step as it was when the speed target was set: the
 # plain computation with L_decoupled (lambda_dec 0.5), which `small` then trained with; `small` has trained
-# without it since (held-out MSE 0.00042 against 0.00092, results/diag_fit_gap.json), so the default's
+# without it since (held-out MSE 0.00042 against 0.00092, results/experiments/diag_fit_gap.json), so the default's
 # speed-up over it mixes the rearrangements with one loss term fewer, and is reported apart.
 VARIANTS = {"filed": (False, False, True), "plain": (False, False, None), "shortcuts": (True, False, None),
             "default": (True, True, None)}
@@ -169,7 +169,7 @@ def main() -> int:
     ap.add_argument("--quality-data", default=None, help="a replay buffer for the quality check (e.g. data/laptop.zarr)")
     ap.add_argument("--quality-steps", type=int, default=300)
     ap.add_argument("--quality-set", action="append", default=["model.alpha=0.8"], metavar="KEY=VALUE")
-    ap.add_argument("--out", default="results/bench_train.json")
+    ap.add_argument("--out", default="results/bench/train.json")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     res = {"bench": "train_speed", "command": " ".join(["python", *sys.argv]), "config": a.config,

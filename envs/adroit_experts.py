@@ -37,7 +37,7 @@ Phases (targets are computed from the handle's / door's current pose, so they fo
 Seeded variety: each episode draws small offsets of the grip point along the bar and of the
 approach height, so demonstrations are not identical for identical layouts.
 
-Measured (bench/adroit_door_expert.py, results/adroit_door_expert.json): see docs/envs.md; about
+Measured (experiments/adroit_door_expert.py, results/experiments/adroit_door_expert.json): see docs/envs.md; about
 95% success within the env's 200-step horizon, most episodes succeed after 125-190 steps.
 """
 from __future__ import annotations
@@ -121,7 +121,8 @@ class DoorExpert:
         d = self.env.sim.data
         return float(d.qpos[self.env.sim.model.jnt_qposadr[self._latch_j]])
 
-    def _hinge(self) -> float:
+    def hinge(self) -> float:
+        """The door hinge angle [rad]."""
         d = self.env.sim.data
         return float(d.qpos[self.env.sim.model.jnt_qposadr[self._hinge_j]])
 
@@ -198,7 +199,7 @@ class DoorExpert:
         """This step's (S_grasp target, ARRz target, wrist weight); advances the phase."""
         d = self.env.sim.data
         bar = self._grip_point()
-        latch, hinge = self._latch(), self._hinge()
+        latch, hinge = self._latch(), self.hinge()
         roll, wrist = 0.0, 0.0  # palm down, wrist not used, unless a phase says otherwise
 
         if self.phase == "reach":

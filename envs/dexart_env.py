@@ -199,6 +199,12 @@ class DexArtEnv(gym.Env):
     def data(self) -> mujoco.MjData:
         return self._inst.data
 
+    @property
+    def instance(self) -> "_Instance":
+        """The loaded object instance: its model and data, and the indices of its parts (object body,
+        hinge qpos address, object / handle / finger geoms)."""
+        return self._inst
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         rng = self.np_random
@@ -303,7 +309,8 @@ class DexArtEnv(gym.Env):
             return self.progress() > BUCKET_PROGRESS and self.lift_height() > BUCKET_LIFT
         return self.progress() >= 1.0
 
-    def _contacts(self) -> tuple[bool, int]:
+    def contacts(self) -> tuple[bool, int]:
+        """(a finger touches the object, how many hand parts touch its handle) at this step."""
         inst, d = self._inst, self._inst.data
         if d.ncon == 0:
             return False, 0
@@ -316,7 +323,7 @@ class DexArtEnv(gym.Env):
         return bool(touch.any()), len(np.unique(on_handle))
 
     def _events(self) -> list[str]:
-        touch, n_parts = self._contacts()
+        touch, n_parts = self.contacts()
         grasp = n_parts >= 3
         events = []
         if touch and not self._contact:

@@ -103,7 +103,7 @@ class BucketExpert(_Scripted):
     - the pull follows the arc slightly inside it (no tension on the hinge, which tipped the
       bucket) and never leads the measured bail angle by more than ``lead``.
     - the hook goes down 4.5-5.5 cm beyond the wire: at 3-4 cm the fingertips cleared it by about
-      1 cm, and a policy that places the hook 1-2 cm short (bench/diag_bucket_stages.py) came down
+      1 cm, and a policy that places the hook 1-2 cm short (experiments/diag_bucket_stages.py) came down
       on the wire instead of beyond it.
     The hook's hollow (where the wire should sit) is the palm-fixed point HOLLOW.
     """
@@ -135,9 +135,10 @@ class BucketExpert(_Scripted):
         self.over = r.uniform(0.3, 0.6)  # fraction of the way to the hinge line the hook moves while lifting
         self.phi = BAIL_LYING
         self.lift_from = None
-        self._freeze()  # self.frame: (hinge position, bucket rotation)
+        self.freeze()  # self.frame: (hinge position, bucket rotation)
 
-    def _freeze(self) -> None:
+    def freeze(self) -> None:
+        """Freeze the bucket frame (hinge position, bucket rotation) at this step into ``self.frame``."""
         d = self.env.data
         bail = d.body("bail")
         q = d.qpos[self.env._inst.object_qadr]
@@ -172,7 +173,7 @@ class BucketExpert(_Scripted):
         # thumb tucked under the palm, clear of the bail's arms
         self.finger_ctrl(ctrl, 0.35 * curl, 1.5 * curl, 1.35 * curl, thumb=tuple(curl * np.array(self.TUCK)))
         if t <= e[1]:
-            self._freeze()  # track the bucket's pose while approaching; frozen from when the hook goes in
+            self.freeze()  # track the bucket's pose while approaching; frozen from when the hook goes in
         lying, outward = self.lying_and_outward()
         beyond = lying + self.out * outward
         if t < e[0]:
@@ -213,7 +214,7 @@ def _lerp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
 
 # How far the fingertips go in under the lid's front edge [m]. The laptop's go 3.5-4.5 cm, deep enough
 # that a policy 1-2 cm short still lifts the lid: at 2-3 cm a policy's shallower insertion let the edge
-# slip off the fingertips as the lid rose (bench/diag_lid_stages.py, docs/training.md).
+# slip off the fingertips as the lid rose (experiments/diag_lid_stages.py, docs/training.md).
 LID_INSERT = {"laptop": (0.035, 0.045), "toilet": (0.02, 0.03)}
 
 

@@ -150,7 +150,7 @@ class TrainConfig:
     """lambda_dec weighting L_decoupled (paper: 0.5)."""
     lambda_temporal: float = 0.01
     """L_temp_diff and L_change_rate weight (appendix B gives none; ours 0.01, chosen on held-out
-    NFE-1 MSE: 0.1 doubled it, results/diag_koopmanflow_fit.json)."""
+    NFE-1 MSE: 0.1 doubled it, results/experiments/diag_koopmanflow_fit.json)."""
     lambda_spatial: float = 0.01
     """L_spatial weight (appendix B gives none; ours 0.01)."""
     lambda_recon: float = 0.1
@@ -211,8 +211,8 @@ class TrainConfig:
     """torch.compile the encoders and the velocity field of the student and the EMA teacher for the
     training step (validation and checkpoints stay eager). true | false | auto (`small`): compile when
     the run's steps pay for it, from COMPILE_AUTO_STEPS["cold"] (3000) steps with an empty compile
-    cache and ["warm"] (500) with a warm one (kf-train's own cache; measured: results/compile_cache.json,
-    results/bench_train.json). A compile happens at start and once more when the frequency mask
+    cache and ["warm"] (500) with a warm one (kf-train's own cache; measured: results/bench/compile_cache.json,
+    results/bench/train.json). A compile happens at start and once more when the frequency mask
     freezes. Where the compiler fails, training goes on eagerly with a warning."""
 
     def validate(self) -> "TrainConfig":
@@ -245,7 +245,7 @@ class TrainConfig:
 
 COMPILE_AUTO_STEPS = {"cold": 3000, "warm": 500}
 """train.compile=auto compiles from this many steps: a compile costs ~190-210 s cold and ~30 s warm on
-2 cores, and saves ~0.062 s of the ~0.22 s eager step of `small` at batch 128 (results/compile_cache.json)."""
+2 cores, and saves ~0.062 s of the ~0.22 s eager step of `small` at batch 128 (results/bench/compile_cache.json)."""
 
 
 @dataclass
@@ -268,7 +268,7 @@ def _preset(name: str) -> Preset:
                         koopman_dim=128, dynamic_dim=128),
             # L_decoupled off at this budget (ours, chosen on held-out NFE-1 MSE: on the laptop demos at
             # 2000 x 128 it doubles it, 0.00092 against 0.00042, and each of its terms alone costs as
-            # much; results/diag_fit_gap.json); ``--set train.use_decoupled=true`` for the paper's
+            # much; results/experiments/diag_fit_gap.json); ``--set train.use_decoupled=true`` for the paper's
             # lambda_dec = 0.5, which the ``paper`` preset keeps
             TrainConfig(batch_size=128, steps=2500, lr=5e-4, warmup_steps=100, ckpt_every=250, compile="auto",
                         use_decoupled=False),
@@ -371,22 +371,22 @@ def _experiments() -> dict[str, Experiment]:
     methods = {"koopmanflow": "small", "cfm": "small:cfm", "fm": "small:fm"}
     for m, cfg in methods.items():
         out.append(Experiment(f"ladder-metaworld-{m}", cfg, (*_T4, "train.num_threads=1"), 1500, _MW_DATA,
-                              "the ladder's MetaWorld cell (scripts/ladder.sh)"))
+                              "the ladder's MetaWorld cell (experiments/ladder.sh)"))
         out.append(Experiment(f"ladder-dexart-{m}", cfg, (*_DEXART, "train.num_threads=1"), 4000, _DEXART_DATA,
-                              "the ladder's dexart cell (scripts/ladder.sh)"))
+                              "the ladder's dexart cell (experiments/ladder.sh)"))
     claim = {"koopmanflow": ("small", ()), "cfm": ("small:cfm", ()), "mlp_readout": ("small:mlp_readout", ()),
              "dmd_identity": ("small", ("model.dmd_step=identity",))}
     for m, (cfg, extra) in claim.items():
         out.append(Experiment(f"bucket-claim-{m}", cfg, (*_DEXART, "train.num_threads=1", *extra), 4000,
                               _DEXART_DATA.format(task="dexart-bucket"),
-                              "the pre-registered dexart-bucket test (scripts/bucket_claim.sh, docs/benchmarks.md)"))
+                              "the pre-registered dexart-bucket test (experiments/bucket_claim.sh, docs/benchmarks.md)"))
     ablations = {"full": ("small", ()), "dec": ("small", ("train.use_decoupled=true", "train.lambda_dec=0.5")),
                  "mlp_readout": ("small:mlp_readout", ()), "no_reg": ("small", ("train.use_reg=false",)),
                  "no_ct": ("small", ("train.use_ct=false",)), "dmd_advance": ("small", ("model.dmd_step=advance",)),
                  "dmd_identity": ("small", ("model.dmd_step=identity",))}
     for v, (cfg, extra) in ablations.items():
         out.append(Experiment(f"ablation-{v}", cfg, (*_T4, *extra), None, "",
-                              "an ablation of scripts/ablations.sh (the task's ladder budget: --steps)"))
+                              "an ablation of experiments/ablations.sh (the task's ladder budget: --steps)"))
     # T = 16, 8 executed (issue-tracked recipe: the paper's horizon for RoboTwin, 8 of 16 executed so that
     # delays up to 8 steps leave every chunk its part): the readouts that make K_loc predict, against cfm
     h16 = {"koopmanflow": ("small-h16", ()), "forecast": ("small-h16", ("model.dmd_step=forecast",)),

@@ -245,7 +245,7 @@ def localized_dmd(Z: torch.Tensor, tau_w: int, lam: float = 1e-3, solver: str = 
       written back at tau. It moves every step's content one step earlier, so the per-step content a
       velocity needs at tau (the noise of x_t at tau) must already sit at tau-1 in h_in. We default to
       onestep for that reason; on the dexart demos at T = 4 both trained to the same loss
-      (results/diag_hkffn_learning.json).
+      (results/experiments/diag_hkffn_learning.json).
     - ``identity``: no DMD (K_loc = I), the ablation that measures what the local operator adds.
     - ``forecast`` (ours): out[:, tau] = K_loc([tau - tau_w, tau - 1]) z_{tau-1}, the operator
       fitted on the trailing window applied to that window's last state, which is a column of Y but

@@ -167,7 +167,7 @@ class Lift(nn.Module):
     Why: with a plain MLP for E and D the readout E -> K -> D -> Proj is five maps deep, and on the
     dexart-bucket demos the HKFFN learned ~7x slower than an MLP readout (fm loss 0.58 vs 0.10 after
     150 tiny steps); on fixed backbone features the plain stack needed 3x the steps of a linear
-    readout, this one none (results/diag_hkffn_learning.json).
+    readout, this one none (results/experiments/diag_hkffn_learning.json).
     """
 
     def __init__(self, i: int, hidden: int, o: int):

@@ -1,5 +1,6 @@
-"""bench/ladder_report.py: the ladder's and the ablations' tables and plot from kf-eval's JSON files,
-and the ladder scripts parse."""
+"""experiments/ladder_report.py and experiments/bucket_summary.py, run as the scripts they are: the
+ladder's, the ablations', the seeds' and the bucket test's tables and plot from kf-eval's JSON files;
+and the experiment scripts parse."""
 
 import json
 import subprocess
@@ -7,9 +8,28 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
+METAWORLD = ("drawer-open", "door-open", "button-press-topdown", "plate-slide", "window-open", "lever-pull")
 
-import ladder_report  # noqa: E402
+
+def report(res: Path, png: Path | None = None) -> tuple[str, dict]:
+    """Run experiments/ladder_report.py on ``res``: (its stdout, its summary JSON)."""
+    js = res.parent / "summary.json"
+    run = subprocess.run([sys.executable, str(ROOT / "experiments" / "ladder_report.py"), "--results", str(res),
+                          "--json", str(js), "--png", str(png or "")], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stdout + run.stderr
+    return run.stdout, json.loads(js.read_text())
+
+
+SEEDS = "over training seeds (success % per seed, seed 0 first; the mean in brackets):"
+CLAIM = "The pre-registered dexart-bucket test (success %; pooled over the cells):"
+
+
+def section(out: str, header: str) -> str:
+    """The table printed after ``header`` (up to the next blank line); empty when it was not printed."""
+    if header not in out:
+        return ""
+    rest = out.split(header, 1)[1].lstrip("\n")
+    return rest.split("\n\n", 1)[0]
 
 
 def _result(path: Path, successes: int, n: int = 50, nfe: int = 1, mse: float = 0.001) -> None:
@@ -21,18 +41,17 @@ def _result(path: Path, successes: int, n: int = 50, nfe: int = 1, mse: float = 
 
 def test_tables_and_plot_from_the_result_files(tmp_path):
     res = tmp_path / "results"
-    for i, t in enumerate(ladder_report.METAWORLD):
+    for i, t in enumerate(METAWORLD):
         _result(res / "ladder" / f"metaworld-{t}-koopmanflow.json", 40 + i)
     _result(res / "ladder" / "dexart-laptop-cfm-seen.json", 41)
-    _result(res / "ablation" / "metaworld-lever-pull-full.json", 45)
-    _result(res / "ablation" / "metaworld-lever-pull-no_reg.json", 30, mse=0.0005)
-    _result(res / "ablation" / "metaworld-lever-pull-full-nfe5.json", 47, nfe=5)
-    _result(res / "ablation" / "metaworld-lever-pull-dec05-full.json", 33)  # the earlier default's set
-    _result(res / "ablation" / "metaworld-lever-pull-dec05-no_dec.json", 36)
+    _result(res / "experiments" / "ablation" / "metaworld-lever-pull-full.json", 45)
+    _result(res / "experiments" / "ablation" / "metaworld-lever-pull-no_reg.json", 30, mse=0.0005)
+    _result(res / "experiments" / "ablation" / "metaworld-lever-pull-full-nfe5.json", 47, nfe=5)
+    _result(res / "experiments" / "ablation" / "metaworld-lever-pull-dec05-full.json", 33)  # the earlier default's set
+    _result(res / "experiments" / "ablation" / "metaworld-lever-pull-dec05-no_dec.json", 36)
     _result(res / "ladder" / "dexart-laptop-koopmanflow-dec05-seen.json", 20)
-    png, js = tmp_path / "ladder.png", tmp_path / "summary.json"
-    assert ladder_report.main(["--results", str(res), "--png", str(png), "--json", str(js)]) == 0
-    summary = json.loads(js.read_text())
+    png = tmp_path / "ladder.png"
+    out, summary = report(res, png)
     kf = summary["ladder"]["KoopmanFlow (w/o L_decoupled) NFE 1"]
     assert kf["drawer-open"]["success_pct"] == 80.0 and kf["lever-pull"]["success_pct"] == 90.0
     assert kf["dexart-laptop seen"] is None  # no file: not run
@@ -44,10 +63,9 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
     earlier = summary["ablations"]["metaworld-lever-pull, with L_decoupled"]
     assert earlier["lambda_dec = 0"]["successes"] == 36 and earlier["without L_reg"] is None
     assert summary["ladder"]["KoopmanFlow + L_decoupled (lambda_dec 0.5) NFE 1"]["dexart-laptop seen"]["successes"] == 20
-    md = ladder_report.markdown(ladder_report.ladder(res), ladder_report.ablations(res))
+    md = compact = out  # the full tables first, then the compact one
     assert "| KoopmanFlow (w/o L_decoupled) NFE 1 | 80 | 82 | 84 | 86 | 88 | 90 | not run |" in md
     assert "| 85.0 |" in md  # the MetaWorld mean of the six cells
-    compact = ladder_report.markdown_compact(ladder_report.ladder(res))
     assert "| KoopmanFlow (w/o L_decoupled) NFE 1 | 85.0 | not run | not run | not run |" in compact
     assert "| cfm NFE 1 | not run | 82 / not run |" in compact
     assert "| fm NFE 10 |" not in md and "| fm NFE 10 |" not in compact  # nothing of fm run: no row
@@ -57,20 +75,21 @@ def test_tables_and_plot_from_the_result_files(tmp_path):
 
 def test_the_seed_table_gathers_each_cells_seeds(tmp_path):
     res = tmp_path / "results"
-    for i, t in enumerate(ladder_report.METAWORLD):
+    for i, t in enumerate(METAWORLD):
         _result(res / "ladder" / f"metaworld-{t}-koopmanflow.json", 40 + i)
         _result(res / "ladder" / f"metaworld-{t}-cfm.json", 30)
-        _result(res / "seeds" / f"metaworld-{t}-koopmanflow-seed1.json", 30 + i)
-    _result(res / "seeds" / "metaworld-plate-slide-cfm-seed1.json", 40)
+        _result(res / "experiments" / "seeds" / f"metaworld-{t}-koopmanflow-seed1.json", 30 + i)
+    _result(res / "experiments" / "seeds" / "metaworld-plate-slide-cfm-seed1.json", 40)
     _result(res / "ladder" / "metaworld-plate-slide-fm.json", 10)  # fm: no second seed, no row
-    sd = ladder_report.seeds(res)
+    out, summary = report(res)
+    sd = summary["seeds"]
     assert set(sd) == {"KoopmanFlow (w/o L_decoupled) NFE 1", "cfm NFE 1"}
     kf = sd["KoopmanFlow (w/o L_decoupled) NFE 1"]
-    assert kf["drawer-open"]["seeds"] == {0: 80.0, 1: 60.0} and kf["drawer-open"]["mean"] == 70.0
+    assert kf["drawer-open"]["seeds"] == {"0": 80.0, "1": 60.0} and kf["drawer-open"]["mean"] == 70.0
     assert kf["MetaWorld mean"] == 75.0  # (85 + 65) / 2 over the six tasks
     cfm = sd["cfm NFE 1"]
     assert cfm["plate-slide"]["mean"] == 70.0 and cfm["MetaWorld mean"] is None  # one task has two seeds, five one
-    md = ladder_report.markdown_seeds(sd)
+    md = section(out, SEEDS)
     assert "| KoopmanFlow (w/o L_decoupled) NFE 1 | 80 / 60 (70) |" in md and "| cfm NFE 1 | 60 | 60 | 60 | 60 / 80 (70) |" in md
     assert md.splitlines()[-1].endswith("| - |")
 
@@ -79,49 +98,44 @@ def test_the_seed_table_has_a_laptop_column_only_where_a_laptop_cell_has_two_see
     res = tmp_path / "results"
     _result(res / "ladder" / "dexart-laptop-koopmanflow-seen.json", 47)
     _result(res / "ladder" / "dexart-laptop-koopmanflow-unseen.json", 41)
-    _result(res / "seeds" / "dexart-laptop-koopmanflow-seen-seed1.json", 43)
-    sd = ladder_report.seeds(res)
-    kf = sd["KoopmanFlow (w/o L_decoupled) NFE 1"]
-    assert kf["dexart-laptop seen"]["seeds"] == {0: 94.0, 1: 86.0} and kf["dexart-laptop seen"]["mean"] == 90.0
-    assert kf["dexart-laptop unseen"]["seeds"] == {0: 82.0} and kf["MetaWorld mean"] is None
-    md = ladder_report.markdown_seeds(sd)
+    _result(res / "experiments" / "seeds" / "dexart-laptop-koopmanflow-seen-seed1.json", 43)
+    out, summary = report(res)
+    kf = summary["seeds"]["KoopmanFlow (w/o L_decoupled) NFE 1"]
+    assert kf["dexart-laptop seen"]["seeds"] == {"0": 94.0, "1": 86.0} and kf["dexart-laptop seen"]["mean"] == 90.0
+    assert kf["dexart-laptop unseen"]["seeds"] == {"0": 82.0} and kf["MetaWorld mean"] is None
+    md = section(out, SEEDS)
     assert "dexart-laptop seen | MetaWorld mean |" in md.splitlines()[0]  # unseen: one seed, no column
     assert md.splitlines()[-1].endswith("| 94 / 86 (90) | - |")
-    _result(res / "seeds" / "metaworld-lever-pull-koopmanflow-seed1.json", 40)
-    (res / "seeds" / "dexart-laptop-koopmanflow-seen-seed1.json").unlink()
+    _result(res / "experiments" / "seeds" / "metaworld-lever-pull-koopmanflow-seed1.json", 40)
+    (res / "experiments" / "seeds" / "dexart-laptop-koopmanflow-seen-seed1.json").unlink()
     for f in (res / "ladder").glob("dexart-laptop-*"):
         f.unlink()
-    assert "dexart-laptop" not in ladder_report.markdown_seeds(ladder_report.seeds(res))
+    assert "dexart-laptop" not in section(report(res)[0], SEEDS)
 
 
 def test_the_ladder_scripts_parse():
-    for s in ("scripts/ladder.sh", "scripts/ablations.sh", "scripts/bucket_claim.sh", "scripts/cells.sh"):
+    for s in ("experiments/ladder.sh", "experiments/ablations.sh", "experiments/bucket_claim.sh", "experiments/cells.sh"):
         assert subprocess.run(["bash", "-n", str(ROOT / s)]).returncode == 0, s
 
 
 def test_the_bucket_summary_is_the_result_files(tmp_path):
-    """bench/bucket_summary.py: each figure and held-out MSE from its kf-eval file; a missing file is left out;
-    the committed results/bucket/new_expert.json is what the script makes from the committed files."""
-    import bucket_summary
-
+    """experiments/bucket_summary.py: each figure and held-out MSE from its kf-eval file; a missing file is left
+    out; the committed results/experiments/bucket/new_expert.json is what the script makes from the committed files."""
+    script = [sys.executable, str(ROOT / "experiments" / "bucket_summary.py")]
     root = tmp_path / "bucket"
     _result(root / "8k" / "cfm-seen.json", 40)
     data = json.loads((root / "8k" / "cfm-seen.json").read_text())
     data.update(ever_success_rate=0.82, seed=100000, checkpoint={"training": {"steps": 8000, "config": "small:cfm",
                                                                                "val_mse_nfe1": 0.000226}})
     (root / "8k" / "cfm-seen.json").write_text(json.dumps(data))
-    runs = bucket_summary.summarise(root)["runs"]
+    subprocess.run([*script, "--root", str(root), "--out", str(tmp_path / "s.json")], check=True, capture_output=True)
+    runs = json.loads((tmp_path / "s.json").read_text())["runs"]
     cfm = runs["cfm, NFE 1, 8000 steps"]
     assert cfm["seen"]["successes"] == 40 and cfm["val_mse_nfe1"] == 0.000226 and "unseen" not in cfm
     assert "--config small:cfm --steps 8000" in cfm["train"]
-    committed = json.loads((ROOT / "results" / "bucket" / "new_expert.json").read_text())
-    import os
-    cwd = os.getcwd()
-    try:
-        os.chdir(ROOT)
-        assert bucket_summary.summarise() == committed
-    finally:
-        os.chdir(cwd)
+    committed = json.loads((ROOT / "results" / "experiments" / "bucket" / "new_expert.json").read_text())
+    subprocess.run([*script, "--out", str(tmp_path / "c.json")], cwd=ROOT, check=True, capture_output=True)
+    assert json.loads((tmp_path / "c.json").read_text()) == committed
 
 
 def _masked(path: Path, successes: int, mask=(True, True, False), n: int = 50) -> None:
@@ -142,19 +156,20 @@ def test_the_bucket_claim_pools_the_cells_and_applies_the_preregistered_rule(tmp
             if (s, inst) != (2, "unseen"):
                 _masked(d / f"cfm-seed{s}-{inst}.json", 25, mask=(True, True, True))
     _masked(d / "dmd_identity-seed0-seen.json", 20)
-    bc = ladder_report.bucket_claim(res)
-    assert bc["verdict"] is None  # cfm lacks a cell: no verdict yet
-    assert "not yet" in ladder_report.markdown_claim(bc)
+    out, summary = report(res)
+    assert summary["bucket_claim"]["verdict"] is None  # cfm lacks a cell: no verdict yet
+    assert "not yet" in out.split(CLAIM, 1)[1]
     _masked(d / "cfm-seed2-unseen.json", 25)
-    bc = ladder_report.bucket_claim(res)
+    out, summary = report(res)
+    bc = summary["bucket_claim"]
     kf, cf = bc["methods"]["KoopmanFlow (w/o L_decoupled) NFE 1"], bc["methods"]["cfm NFE 1"]
     assert (kf["successes"], kf["episodes"], cf["successes"]) == (180, 300, 150)
     v = bc["verdict"]
     assert v["gap_points"] == 10.0 and v["verdict"] == "supports the paper"  # +10 is the rule's edge: supports
     assert abs(v["se_points"] - 100 * (0.6 * 0.4 / 300 + 0.5 * 0.5 / 300) ** 0.5) < 0.06
-    md = ladder_report.markdown_claim(bc)
+    md = out.split(CLAIM, 1)[1]
     assert "| KoopmanFlow with K_loc = I | 40 |" in md and "kept 0,1 / var 2" in md and "var EMPTY" in md
     _masked(d / "koopmanflow-seed2-unseen.json", 0)  # 150 / 300: a gap of 0 contradicts
-    assert ladder_report.bucket_claim(res)["verdict"]["verdict"] == "contradicts the paper"
+    assert report(res)[1]["bucket_claim"]["verdict"]["verdict"] == "contradicts the paper"
     _masked(d / "koopmanflow-seed2-unseen.json", 20)  # 170 / 300: +6.7 is inconclusive
-    assert ladder_report.bucket_claim(res)["verdict"]["verdict"] == "inconclusive"
+    assert report(res)[1]["bucket_claim"]["verdict"]["verdict"] == "inconclusive"

@@ -58,3 +58,24 @@ def test_protocol_imports_zenoh_only_in_session_and_never_torch(path, imps):
     assert "torch" not in roots and "mujoco" not in roots
     assert "zenoh" not in roots or path.name == "session.py", f"{path.name} imports zenoh"
     assert not any(m.startswith(("koopmanflow.client", "koopmanflow.server", "koopmanflow.policy")) for m in imps)
+
+
+SCRIPT_MODULES = {p.stem for d in ("bench", "experiments", "scripts") for p in (ROOT / d).glob("*.py")}
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "tests").rglob("*.py")), ids=lambda p: str(p.relative_to(ROOT)))
+def test_tests_are_a_package_that_imports_no_script(path):
+    """Tests reach each other through the ``tests`` package, never through sys.path, and run the bench /
+    experiment scripts as the scripts they are, never by importing them."""
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and isinstance(f := node.func, ast.Attribute):
+            on_sys_path = isinstance(f.value, ast.Attribute) and f.value.attr == "path" and getattr(f.value.value, "id", "") == "sys"
+            assert not (on_sys_path or f.attr == "syspath_prepend"), f"{path.name}:{node.lineno} edits sys.path"
+    roots = {m.split(".")[0] for m in imports(path, "tests")}
+    assert not roots & SCRIPT_MODULES, f"{path.name} imports {sorted(roots & SCRIPT_MODULES)}"
+    assert (path.parent / "__init__.py").exists(), f"{path.parent} is not a package"
+
+
+def test_bench_holds_the_benchmarks_alone():
+    files = sorted(p.name for p in (ROOT / "bench").iterdir() if p.name != "__pycache__")
+    assert len(files) <= 6, files

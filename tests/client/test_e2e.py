@@ -4,7 +4,7 @@ import json
 import signal
 
 import pytest
-from loopback import endpoint
+from tests.client.loopback import endpoint
 
 pytest.importorskip("torch")
 pytest.importorskip("mujoco")

@@ -72,7 +72,7 @@ def test_a_delay_and_a_join_are_recorded_and_change_the_episode(procs, tiny_ckpt
 
 
 def test_workers_give_the_sequential_episodes_and_connect_evaluates_a_served_policy(procs, tiny_ckpt, tmp_path):
-    from loopback import endpoint
+    from tests.client.loopback import endpoint
 
     ck = tiny_ckpt(ENV_ID)
     common = ["--env", ENV_ID, "--episodes", 3, "--max-steps", STEPS, "--seed", 11]

@@ -5,7 +5,7 @@ import signal
 import time
 
 import pytest
-from loopback import endpoint
+from tests.client.loopback import endpoint
 
 pytest.importorskip("torch")
 pytest.importorskip("mujoco")

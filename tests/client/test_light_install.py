@@ -9,7 +9,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from loopback import endpoint
+from tests.client.loopback import endpoint
 
 pytestmark = pytest.mark.install
 
@@ -30,7 +30,7 @@ SCRIPT = textwrap.dedent("""
 
 
 def test_install_without_extras_imports_client_and_protocol_only(tmp_path):
-    from dummy_server import DummyPolicy
+    from tests.client.dummy_server import DummyPolicy
 
     from koopmanflow.protocol.session import open_session
     from koopmanflow.protocol import TransportSettings

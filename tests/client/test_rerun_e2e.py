@@ -9,7 +9,7 @@ import signal
 
 import numpy as np
 import pytest
-from loopback import endpoint
+from tests.client.loopback import endpoint
 
 pytest.importorskip("torch")
 pytest.importorskip("mujoco")

@@ -3,7 +3,7 @@
 import gymnasium
 import numpy as np
 import pytest
-from dummy_server import N, S, DummyPolicy
+from tests.client.dummy_server import N, S, DummyPolicy
 from gymnasium import spaces
 
 from koopmanflow.client import InProcessSource, PolicyError, SpecMismatch

@@ -54,7 +54,7 @@ def test_no_expert_yet_for_hammer_and_pen(env_id):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_door_expert_opens_the_door(seed):
-    # bench/adroit_door_expert.py measures the rate (results/adroit_door_expert.json); these seeds
+    # experiments/adroit_door_expert.py measures the rate (results/experiments/adroit_door_expert.json); these seeds
     # succeed there, so a failure here means the expert (or the env under it) changed.
     env = make_env("adroit-door")
     try:
@@ -69,8 +69,8 @@ def test_door_expert_opens_the_door(seed):
             events += info["events"]
             steps += 1
             done = term or trunc
-        assert info["success"] and term, f"seed {seed}: door at {expert._hinge():.2f} rad, phase {expert.phase}"
-        assert expert._hinge() >= 1.35 and steps < env.unwrapped.max_episode_steps
+        assert info["success"] and term, f"seed {seed}: door at {expert.hinge():.2f} rad, phase {expert.phase}"
+        assert expert.hinge() >= 1.35 and steps < env.unwrapped.max_episode_steps
         assert expert._latch() > 1.1  # the latch was turned past the unlock angle on the way
         assert "contact" in events and "grasp" in events  # the lever was gripped
     finally:

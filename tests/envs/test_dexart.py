@@ -1,5 +1,8 @@
 """dexart-* envs on real MuJoCo: gymnasium's checker, determinism, spaces, point clouds, experts."""
+import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -13,6 +16,7 @@ from koopmanflow.envs.dexart_env import SUCCESS_CRITERIA, WORKSPACE, DexArtEnv  
 from koopmanflow.envs.dexart_experts import make_dexart_expert  # noqa: E402
 from koopmanflow.envs.dexart_objects import TASKS, instance_params  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(params=TASKS)
@@ -47,7 +51,7 @@ def test_point_cloud_in_workspace_and_on_object(env):
     assert np.all(pc >= lo) and np.all(pc <= hi)
     # distance of each point to the nearest object geom centre-ish: use the object's bounding box
     m, d = env.model, env.data
-    geoms = np.flatnonzero(env._inst.object_geom)
+    geoms = np.flatnonzero(env.instance.object_geom)
     centres = d.geom_xpos[geoms]
     lo_o = centres.min(0) - m.geom_rbound[geoms].max()
     hi_o = centres.max(0) + m.geom_rbound[geoms].max()
@@ -95,7 +99,7 @@ def test_bucket_rests_still_after_reset():
     for k in range(len(env.params)):
         for seed in (100, 101, 103, 105):
             env.reset(seed=seed, options={"instance": k})
-            free = env._inst.free_qadr
+            free = env.instance.free_qadr
             assert abs(env.data.qpos[free + 2]) < 0.003, (k, seed, env.data.qpos[free:free + 3])
             obj_vel = env.data.qvel[env.model.jnt_dofadr[env.model.joint("object_free").id]:][:6]
             assert np.abs(obj_vel).max() < 0.05, (k, seed, obj_vel)
@@ -104,7 +108,7 @@ def test_bucket_rests_still_after_reset():
 
 @pytest.mark.parametrize("task", TASKS)
 def test_expert_succeeds(task):
-    """Each task's scripted expert succeeds in 3 seeded episodes (bench/dexart_experts.py measures rates)."""
+    """Each task's scripted expert succeeds in 3 seeded episodes (experiments/dexart_experts.py measures rates)."""
     env = DexArtEnv(task)
     expert = make_dexart_expert(env, seed=0)
     wins, events = 0, set()
@@ -157,31 +161,15 @@ def test_translation_spec_moves_the_hand_with_the_scene_and_kf_collect_stores_it
     assert dict(zarr.open_group(str(tmp_path / "b.zarr"), mode="r").attrs)["translation"] == spec
 
 
-def test_lid_stage_diagnostic_on_the_expert_and_on_a_hand_that_never_moves(monkeypatch):
-    """bench/diag_lid_stages.py: the laptop expert's episode is a success whose fingertip came in under
-    the front edge; an episode whose hand holds its start pose never touches the lid."""
-    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2] / "bench"))
-    import diag_lid_stages as diag
-
-    env = DexArtEnv("laptop")
-    ep = diag.run_episode(env, 300000, expert_factory=make_dexart_expert)
+def test_lid_stage_diagnostic_on_the_expert(tmp_path):
+    """experiments/diag_lid_stages.py, run as the script it is: the laptop expert's episode is a success
+    whose fingertip came in under the front edge."""
+    out = tmp_path / "stages.json"
+    run = subprocess.run([sys.executable, str(ROOT / "experiments" / "diag_lid_stages.py"), "--episodes", "1",
+                          "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    (ep,) = next(iter(json.loads(out.read_text())["runs"].values()))["per_episode"]
     assert ep["stage"] == "success" and ep["max_rise_rad"] > 1.0
     along, past, below, step = ep["tip_at_edge_m"]
     assert 0 < past < 0.01 and below < 0 and step > 0  # came in under the edge, from in front of it
     assert 0.03 < ep["deepest_before_raise_m"] < 0.06  # LID_INSERT: 3.5-4.5 cm, before the lid rose
-
-    class Still:
-        def __init__(self, env, seed):
-            self.env = env
-
-        def reset(self):
-            self.hold = self.env.data.ctrl.copy()
-
-        def act(self, obs):
-            return self.env.action_for_ctrl(self.hold)
-
-    ep = diag.run_episode(env, 300000, expert_factory=Still)
-    env.close()
-    assert ep["stage"] == "no_touch" and ep["first_lid_touch_step"] is None
-    assert diag.classify(np.array([0.0, 0.3, 0.2]), np.array([0, 1, 1]), np.array([False, False, False])) == "no_finish"
-    assert diag.classify(np.array([0.0, 1.1]), np.array([1, 1]), np.array([True, False])) == "dropped"

@@ -1,18 +1,13 @@
 """Fixtures: a PolicyServer over the DummyPolicy (tests/client/dummy_server.py) on a free loopback port."""
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "client"))
+from tests.client.dummy_server import DummyPolicy
+from tests.client.loopback import free_port
 
-from dummy_server import DummyPolicy  # noqa: E402
-from loopback import free_port  # noqa: E402
-
-from koopmanflow.protocol.session import open_session  # noqa: E402
-from koopmanflow.protocol import TransportSettings  # noqa: E402
-from koopmanflow.server.policy_server import PolicyServer, ServerConfig  # noqa: E402
+from koopmanflow.protocol.session import open_session
+from koopmanflow.protocol import TransportSettings
+from koopmanflow.server.policy_server import PolicyServer, ServerConfig
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ import time
 
 import pytest
 import zenoh
-from dummy_server import DummyPolicy, dummy_obs
+from tests.client.dummy_server import DummyPolicy, dummy_obs
 
 from koopmanflow.client import PolicyClient, PolicyTimeout
 from koopmanflow.protocol import TransportSettings

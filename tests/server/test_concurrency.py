@@ -3,7 +3,7 @@
 import threading
 
 import numpy as np
-from dummy_server import DummyPolicy, dummy_obs
+from tests.client.dummy_server import DummyPolicy, dummy_obs
 
 from koopmanflow.client import PolicyClient
 from koopmanflow.protocol import TransportSettings

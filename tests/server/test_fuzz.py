@@ -1,4 +1,4 @@
-"""The reliability suite in small: a client written from docs/protocol.md alone (bench/wire_client.py,
+"""The reliability suite in small: a client written from docs/protocol.md alone (tests/reliability/wire_client.py,
 importing nothing of this package) against a real PolicyServer on loopback, and a few thousand fuzzed
 messages, each of which must get exactly one coded reply while the server keeps serving."""
 
@@ -9,15 +9,14 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from dummy_server import DummyPolicy
+from tests.client.dummy_server import DummyPolicy
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "bench"))
+from tests.reliability import fuzz
+from tests.reliability.wire_client import WireClient, pack
 
-import fuzz  # noqa: E402
-from wire_client import WireClient, pack  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 VALID_OBS = {"agent_pos": np.full((1, 5), 0.25, np.float32), "point_cloud": np.zeros((1, 16, 3), np.float32)}
 
@@ -25,7 +24,7 @@ VALID_OBS = {"agent_pos": np.full((1, 5), 0.25, np.float32), "point_cloud": np.z
 @pytest.fixture(scope="module")
 def served():
     """One server and one wire client for the whole module (hypothesis calls the test many times)."""
-    from loopback import free_port
+    from tests.client.loopback import free_port
 
     from koopmanflow.protocol.session import open_session
     from koopmanflow.protocol import TransportSettings
@@ -54,7 +53,7 @@ def still_serving(server, client) -> None:
 
 def test_the_wire_client_needs_nothing_of_this_package(served):
     server, _, ep = served
-    code = ("import sys; sys.path.insert(0, 'bench'); import numpy as np; from wire_client import WireClient\n"
+    code = ("import sys; import numpy as np; from tests.reliability.wire_client import WireClient\n"
             f"c = WireClient({ep!r}); m = c.meta('kf/*')\n"
             "assert [x['policy']['name'] for x in m] == ['dummy'], m\n"
             "r = c.act(m[0]['replica'], 'kf/dummy', {'agent_pos': np.ones((1, 5), np.float32), "

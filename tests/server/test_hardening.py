@@ -6,7 +6,7 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-from dummy_server import DummyPolicy, dummy_obs
+from tests.client.dummy_server import DummyPolicy, dummy_obs
 
 from koopmanflow.protocol.session import zenoh_config
 from koopmanflow.protocol import (BAD_REQUEST, PROTOCOL_VERSION, ActReply, ActRequest, ErrorReply, ProtocolError,
@@ -161,7 +161,7 @@ def test_the_queue_is_bounded_in_bytes(serve_dummy, client_session):
 def test_zenoh_drops_what_is_far_over_the_limit_before_holding_it():
     """kf-serve sets Zenoh's own reassembly limit to twice its request limit: a message far larger never
     reaches the server (the sender's query times out), one a little larger is answered too_large."""
-    from loopback import free_port
+    from tests.client.loopback import free_port
 
     from koopmanflow.protocol.session import open_session
     from koopmanflow.protocol import TransportSettings

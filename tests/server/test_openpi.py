@@ -22,8 +22,8 @@ import threading
 import msgpack
 import numpy as np
 import pytest
-from dummy_server import DummyPolicy, dummy_obs
-from loopback import free_port
+from tests.client.dummy_server import DummyPolicy, dummy_obs
+from tests.client.loopback import free_port
 
 from koopmanflow.protocol import ALLOWED_DTYPES, BAD_REQUEST, BAD_SHAPE, ArraySpec, PolicyMetadata, ProtocolError
 from koopmanflow.server.openpi_ws import OpenpiEndpoint, map_observation, packb, spec_key_for, unpackb

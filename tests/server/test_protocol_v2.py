@@ -3,8 +3,8 @@ and an observation older than max_obs_age never gets an ok reply (server side an
 
 import numpy as np
 import pytest
-from dummy_server import DummyPolicy, dummy_obs
-from test_server_errors import query
+from tests.client.dummy_server import DummyPolicy, dummy_obs
+from tests.server.test_server_errors import query
 
 from koopmanflow.client import PolicyClient, PolicyError
 from koopmanflow.protocol import (SUPPORTED_VERSIONS, ActReply, ActRequest, ErrorReply, Meta, TransportSettings,

@@ -5,7 +5,7 @@ import urllib.request
 
 import numpy as np
 import pytest
-from loopback import free_port
+from tests.client.loopback import free_port
 
 from koopmanflow.protocol import ArraySpec, PolicyMetadata
 

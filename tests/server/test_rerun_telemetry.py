@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from dummy_server import T, DummyPolicy, dummy_obs
+from tests.client.dummy_server import T, DummyPolicy, dummy_obs
 
 from koopmanflow.client import PolicyClient
 from koopmanflow.protocol import TransportSettings

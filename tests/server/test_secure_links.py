@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from loopback import free_port
+from tests.client.loopback import free_port
 
 pytest.importorskip("torch")
 

@@ -6,7 +6,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from dummy_server import DummyPolicy, dummy_obs
+from tests.client.dummy_server import DummyPolicy, dummy_obs
 
 from koopmanflow.protocol import (PROTOCOL_VERSION, ActReply, ActRequest, ErrorReply, Limits, decode_reply,
                                   decode_stats, encode, packb)

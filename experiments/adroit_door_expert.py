@@ -1,7 +1,7 @@
 """Measure the ``adroit-door`` scripted expert's success rate over seeded episodes.
 
-Writes results/adroit_door_expert.json. Usage:
-    MUJOCO_GL=egl python bench/adroit_door_expert.py [--episodes 50] [--seed 0]
+Writes results/experiments/adroit_door_expert.json. Usage:
+    MUJOCO_GL=egl python experiments/adroit_door_expert.py [--episodes 50] [--seed 0]
 
 Episode k resets with seed ``seed + k`` and one expert (seeded ``seed``) runs them all, as
 kf-collect does, in the registered env (default observation, 200-step horizon, the episode ends
@@ -46,11 +46,11 @@ def measure(episodes: int, seed: int = 0) -> dict:
             while not done:
                 obs, _, term, trunc, info = env.step(expert.act(obs))
                 n += 1
-                best = max(best, expert._hinge())
+                best = max(best, expert.hinge())
                 done = term or trunc
             t_total += time.perf_counter() - t0
             steps += n
-            final.append(expert._hinge())
+            final.append(expert.hinge())
             peak.append(best)
             if info["success"]:
                 wins += 1
@@ -77,7 +77,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("results/adroit_door_expert.json"))
+    ap.add_argument("--out", type=Path, default=Path("results/experiments/adroit_door_expert.json"))
     args = ap.parse_args()
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be >= 1; got {args.episodes}")

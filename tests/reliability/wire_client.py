@@ -1,9 +1,9 @@
 """A koopmanflow client written from docs/protocol.md alone: zenoh + msgpack + numpy, nothing of this package.
 
-It is what the reliability suite (bench/fuzz.py, bench/soak.py, tests/server/test_fuzz.py) talks to
+It is what the reliability suite (tests/reliability/fuzz.py, tests/reliability/soak.py, tests/server/test_fuzz.py) talks to
 kf-serve with, so the document is checked by code that cannot lean on the package's own codec:
 
-    from wire_client import WireClient
+    from tests.reliability.wire_client import WireClient
     with WireClient("tcp/127.0.0.1:7447") as c:
         meta = c.meta("kf/dexart-bucket")[0]
         reply = c.act(meta["replica"], "kf/dexart-bucket", obs, step=0)   # a dict: act_reply or error

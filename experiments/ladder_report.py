@@ -1,18 +1,18 @@
 """The ladder's and the ablations' tables and bar plot, from the per-episode JSON files of kf-eval.
 
-    python bench/ladder_report.py [--results results] [--png docs/ladder.png] [--json results/ladder_summary.json]
+    python experiments/ladder_report.py [--results results] [--png docs/ladder.png] [--json results/ladder/summary.json]
 
-Reads ``results/ladder/<task>-<method>[-seen|-unseen].json`` (scripts/ladder.sh; method
+Reads ``results/ladder/<task>-<method>[-seen|-unseen].json`` (experiments/ladder.sh; method
 ``koopmanflow-dec05``: KoopmanFlow trained with L_decoupled at the paper's lambda_dec 0.5, the earlier
-default) and ``results/ablation/<task>-<variant>[-nfe<K>].json`` (scripts/ablations.sh; the set
+default) and ``results/experiments/ablation/<task>-<variant>[-nfe<K>].json`` (experiments/ablations.sh; the set
 ``<task>-dec05-<variant>.json`` holds the ablations run around that earlier default); prints the tables as
 Markdown (success % over the episodes of each cell, the paper's figures beside them), writes their
 numbers with the file behind each cell to ``--json`` and a bar plot of the ladder to ``--png``.
-The MetaWorld and dexart-laptop cells trained with more seeds (``SEED=S scripts/ladder.sh``:
-``results/seeds/metaworld-<task>-<method>-seed<S>.json``, ``dexart-laptop-<method>-<instances>-seed<S>.json``;
+The MetaWorld and dexart-laptop cells trained with more seeds (``SEED=S experiments/ladder.sh``:
+``results/experiments/seeds/metaworld-<task>-<method>-seed<S>.json``, ``dexart-laptop-<method>-<instances>-seed<S>.json``;
 the ladder's own cell is seed 0) make a table of their own, each cell its seeds' success % and their mean.
 A cell without its file is "not run"; a method with no cell run gets no row. Nothing here trains or
-evaluates. ``--results results/held-out-one`` makes the tables of the earlier ladder, which held one
+evaluates. ``--results results/experiments/held-out-one`` makes the tables of the earlier ladder, which held one
 demonstration of each MetaWorld and Adroit task's ten (5 of dexart's 100) out of training.
 """
 
@@ -92,14 +92,14 @@ def ablations(results: Path) -> dict:
     (around the earlier default). The default's "with L_decoupled" row is that set's "full" cell
     when it has no file of its own (the same configuration)."""
     tasks = sorted({p.name.rsplit("-full", 1)[0].removesuffix("-dec05")
-                    for p in (results / "ablation").glob("*-full.json")})
+                    for p in (results / "experiments" / "ablation").glob("*-full.json")})
     out = {}
     for task in tasks:
         for prefix, table, name in (("", ABLATIONS, task), ("dec05-", ABLATIONS_DEC05, f"{task}, with L_decoupled")):
-            rows = {label: _cell(results / "ablation" / f"{task}-{prefix}{v}.json") for v, label in table}
+            rows = {label: _cell(results / "experiments" / "ablation" / f"{task}-{prefix}{v}.json") for v, label in table}
             if not prefix and rows[DEC_ROW] is None:
-                rows[DEC_ROW] = _cell(results / "ablation" / f"{task}-dec05-full.json")
-            nfe = {f"KoopmanFlow NFE {k}": _cell(results / "ablation" / f"{task}-{prefix}full-nfe{k}.json") for k in (2, 5, 10)}
+                rows[DEC_ROW] = _cell(results / "experiments" / "ablation" / f"{task}-dec05-full.json")
+            nfe = {f"KoopmanFlow NFE {k}": _cell(results / "experiments" / "ablation" / f"{task}-{prefix}full-nfe{k}.json") for k in (2, 5, 10)}
             if any(c is not None for c in nfe.values()):  # the NFE sweep where it was run
                 rows.update(nfe)
             if any(c is not None for c in rows.values()):
@@ -108,14 +108,14 @@ def ablations(results: Path) -> dict:
 
 
 SEED_METHODS = (("koopmanflow", "KoopmanFlow (w/o L_decoupled)", 1), ("cfm", "cfm", 1), ("fm", "fm", 10))
-# the columns of the seed table: (label, file stem under results/ladder/; results/seeds/ adds -seed<S>)
+# the columns of the seed table: (label, file stem under results/ladder/; results/experiments/seeds/ adds -seed<S>)
 SEED_COLUMNS = [*((t, f"metaworld-{t}-{{m}}") for t in METAWORLD),
                 ("dexart-laptop seen", "dexart-laptop-{m}-seen"), ("dexart-laptop unseen", "dexart-laptop-{m}-unseen")]
 
 
 def seeds(results: Path) -> dict:
     """{method label: {column: {"seeds": {seed: success %}, "files": [...], "mean": mean %}}} over the
-    MetaWorld and dexart-laptop cells: seed 0 is the ladder's cell, seeds S >= 1 their results/seeds
+    MetaWorld and dexart-laptop cells: seed 0 is the ladder's cell, seeds S >= 1 their results/experiments/seeds
     files; a method with no second seed anywhere is left out. ``"MetaWorld mean"``: the mean of the
     six tasks' means when every task has the same number of seeds, else None."""
     out = {}
@@ -127,7 +127,7 @@ def seeds(results: Path) -> dict:
             c0 = _cell(results / "ladder" / f"{stem}.json")
             if c0 is not None:
                 cells[0] = c0
-            for f in sorted((results / "seeds").glob(f"{stem}-seed*.json")):
+            for f in sorted((results / "experiments" / "seeds").glob(f"{stem}-seed*.json")):
                 seed = f.stem.rsplit("-seed", 1)[1]
                 if seed.isdigit():
                     cells[int(seed)] = _cell(f)
@@ -165,7 +165,7 @@ CLAIM_BESIDE = (("mlp_readout", "HKFFN -> MLP readout"), ("dmd_identity", "Koopm
 
 
 def bucket_claim(results: Path) -> dict | None:
-    """The pre-registered dexart-bucket test (docs/benchmarks.md, scripts/bucket_claim.sh) from
+    """The pre-registered dexart-bucket test (docs/benchmarks.md, experiments/bucket_claim.sh) from
     ``results/bucket-claim/<method>-seed<S>-{seen,unseen}.json``: each method's cells, its pooled
     success over them, and the verdict of the rule written down before the runs: the pooled gap
     (KoopmanFlow - cfm, points) >= +10 supports the paper's +22.7, <= 0 contradicts it, between is
@@ -315,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--results", default="results")
     ap.add_argument("--png", default="docs/ladder.png")
-    ap.add_argument("--json", default="results/ladder_summary.json")
+    ap.add_argument("--json", default="results/ladder/summary.json")
     a = ap.parse_args(argv)
     results = Path(a.results)
     lad, abl, sd = ladder(results), ablations(results), seeds(results)

@@ -1,8 +1,8 @@
 """Measure each dexart expert's success rate over seeded episodes and the env's steps/s.
 
-Writes results/dexart_experts.json (one entry per task and instance split, merged into what the
+Writes results/experiments/dexart_experts.json (one entry per task and instance split, merged into what the
 file already holds). Usage:
-    MUJOCO_GL=egl python bench/dexart_experts.py [--episodes 30] [--tasks bucket laptop ...]
+    MUJOCO_GL=egl python experiments/dexart_experts.py [--episodes 30] [--tasks bucket laptop ...]
                                                  [--instances seen|unseen] [--seed 0]
 Episode k resets with seed ``seed + k`` and one expert (seeded ``seed``) runs them all, as
 kf-collect does. ``env_steps_per_s`` is the env's own rate with the default observation (one depth
@@ -69,7 +69,7 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="*", default=list(TASKS), choices=list(TASKS))
     ap.add_argument("--instances", choices=["seen", "unseen"], default="seen")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("results/dexart_experts.json"))
+    ap.add_argument("--out", type=Path, default=Path("results/experiments/dexart_experts.json"))
     args = ap.parse_args()
     rows = [measure(t, args.episodes, args.seed, args.instances) for t in args.tasks]
     for r in rows:

@@ -5,7 +5,7 @@
 # small:mlp_readout (HKFFN -> MLP) and KoopmanFlow with K_loc = I (model.dmd_step=identity).
 # Recipe: the bundled policy's (100 demos from seed 1000, model.alpha=0.8, train.state_noise=0.15),
 # 4000 x 128, held-out MSE on 10 demos from seed 5000, the last checkpoint evaluated.
-#   scripts/bucket_claim.sh & scripts/bucket_claim.sh &    # two lanes, one thread each; cells are locked
+#   experiments/bucket_claim.sh & experiments/bucket_claim.sh &    # two lanes, one thread each; cells are locked
 # Runs in runs/bucket-claim/<cell>, results in results/bucket-claim/<cell>-{seen,unseen}.json.
 # Re-running skips finished stages; a cut training run resumes.
 set -euo pipefail
@@ -17,7 +17,7 @@ NICE=${NICE:-nice -n 10}
 CELLS=${CELLS:-"koopmanflow-seed0 cfm-seed0 koopmanflow-seed1 cfm-seed1 koopmanflow-seed2 cfm-seed2 mlp_readout-seed0 dmd_identity-seed0"}
 runs=runs/bucket-claim results=results/bucket-claim
 data=data/dexart-bucket.zarr val=data/dexart-bucket-val.zarr
-# shellcheck source=scripts/lib.sh
+# shellcheck source=experiments/lib.sh
 source "$(dirname "$0")/lib.sh"  # stage
 mkdir -p data "$runs" "$results"
 

@@ -3,16 +3,16 @@
 # evaluation (kf-eval, 50 episodes from seed 100000, NFE 1, the run's last checkpoint):
 #   full          the default (the ladder's KoopmanFlow cell: its run is reused when present)
 #   dec           with L_decoupled at the paper's lambda_dec 0.5 (off in `small`; skipped when the
-#                 earlier default's run results/ablation/<task>-dec05-full.json, the same config, exists)
+#                 earlier default's run results/experiments/ablation/<task>-dec05-full.json, the same config, exists)
 #   mlp_readout   the HKFFN replaced by an MLP readout of similar size
 #   no_reg        without L_reg
 #   no_ct         without L_CT (the CT slice trains as FM)
 #   dmd_advance   the DMD readout K_loc z_tau (the paper's literal form)
 #   dmd_identity  no DMD (K_loc = I)
 # and the NFE sweep 2, 5, 10 of the full run (NFE 1 is its own row). Runs in runs/ablation/<task>-<variant>, results in
-# results/ablation/<task>-<variant>.json (nfe<K> for the sweep). Resumable: finished stages are skipped.
-#   TASK=metaworld-lever-pull STEPS=1500 scripts/ablations.sh
-#   TASK=dexart-laptop STEPS=4000 SET="model.alpha=0.8 train.state_noise=0.15" scripts/ablations.sh
+# results/experiments/ablation/<task>-<variant>.json (nfe<K> for the sweep). Resumable: finished stages are skipped.
+#   TASK=metaworld-lever-pull STEPS=1500 experiments/ablations.sh
+#   TASK=dexart-laptop STEPS=4000 SET="model.alpha=0.8 train.state_noise=0.15" experiments/ablations.sh
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false
@@ -26,12 +26,12 @@ NFES=${NFES-"2 5 10"}  # NFE 1 is the full row itself
 NICE=${NICE:-nice -n 5}
 data=data/${TASK#metaworld-}.zarr val=data/${TASK#metaworld-}-val.zarr  # as the ladder: every demo trains
 for d in "$data" "$val"; do
-  [ -d "$d" ] || { echo "no demonstrations at $d: run scripts/ladder.sh for $TASK first (it collects them)"; exit 2; }
+  [ -d "$d" ] || { echo "no demonstrations at $d: run experiments/ladder.sh for $TASK first (it collects them)"; exit 2; }
 done
-mkdir -p runs/ablation results/ablation
+mkdir -p runs/ablation results/experiments/ablation
 inst=(); case "$TASK" in dexart-*) inst=(--instances seen) ;; esac
 
-# shellcheck source=scripts/lib.sh
+# shellcheck source=experiments/lib.sh
 source "$(dirname "$0")/lib.sh"  # stage
 variant_args() {  # the config and --set flags of a variant
   case "$1" in
@@ -48,8 +48,8 @@ variant_args() {  # the config and --set flags of a variant
 
 for v in $VARIANTS; do
   run=runs/ablation/$TASK-$v
-  if [ "$v" = dec ] && [ -f "results/ablation/$TASK-dec05-full.json" ]; then
-    echo "== skip $TASK dec: results/ablation/$TASK-dec05-full.json is that configuration"; continue
+  if [ "$v" = dec ] && [ -f "results/experiments/ablation/$TASK-dec05-full.json" ]; then
+    echo "== skip $TASK dec: results/experiments/ablation/$TASK-dec05-full.json is that configuration"; continue
   fi
   if [ "$v" = full ] && [ -f "runs/ladder/$TASK-koopmanflow/done" ] && [ ! -e "$run" ]; then
     ln -s "../ladder/$TASK-koopmanflow" "$run"  # the ladder's cell is the full model at this budget
@@ -63,7 +63,7 @@ for v in $VARIANTS; do
       "${extra_args[@]}" --name "$TASK-$v" --out "$run" --no-progress
     touch "$run/done"
   fi
-  out=results/ablation/$TASK-$v.json
+  out=results/experiments/ablation/$TASK-$v.json
   ladder_out=results/ladder/$TASK-koopmanflow.json; case "$TASK" in dexart-*) ladder_out=results/ladder/$TASK-koopmanflow-seen.json ;; esac
   if [ "$v" = full ] && [ -L "$run" ] && [ -f "$ladder_out" ] && [ ! -f "$out" ]; then
     cp "$ladder_out" "$out"  # the ladder's evaluation of the same checkpoint with the same seeds
@@ -72,8 +72,8 @@ for v in $VARIANTS; do
     "${inst[@]}" --json "$out" --no-progress
 done
 for k in $NFES; do
-  out=results/ablation/$TASK-full-nfe$k.json
+  out=results/experiments/ablation/$TASK-full-nfe$k.json
   [ -f "$out" ] || stage "eval $TASK full NFE $k" $NICE "$BIN/kf-eval" --ckpt "runs/ablation/$TASK-full" --env "$TASK" \
     --episodes "$EPISODES" --nfe "$k" "${inst[@]}" --json "$out" --no-progress
 done
-echo "ablations done: results/ablation/"
+echo "ablations done: results/experiments/ablation/"

@@ -1,6 +1,6 @@
 """Where along the chunk and in which action dimensions does a policy's one-step sample miss? (a script)
 
-    python bench/diag_error_spectrum.py --data data/laptop.zarr --ckpt runs/a runs/b ... --out results/x.json
+    python experiments/diag_error_spectrum.py --data data/laptop.zarr --ckpt runs/a runs/b ... --out results/experiments/diag_fit_gap.json
 
 For each checkpoint: held-out chunks of the demonstrations (the validation episodes of its own
 training split), one NFE-1 sample each from fixed noise, and the error (normalised action units):

@@ -16,8 +16,8 @@ finger parts touch the bail, and sorts the episode into the first stage it did n
 Seeds default to 200000.., apart from kf-collect's (1000..) and kf-eval's (100000..): diagnostics
 never look at evaluation episodes.
 
-    python bench/diag_bucket_stages.py --ckpt checkpoints/dexart-bucket-small --episodes 30 \
-        --out results/diag_bucket_stages.json
+    python experiments/diag_bucket_stages.py --ckpt checkpoints/dexart-bucket-small --episodes 30 \
+        --out results/experiments/diag_bucket_stages.json
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def hook_offset(geo) -> list[float]:
     """Where the hook's hollow (the palm point the expert puts the wire in) is relative to the bail's
     grasp point lying on the rim, in the bucket's frame at this step: (outward, along the bar, up) [m].
     The expert comes down 4.5-5.5 cm outward of the wire (3-4 cm before) and 8 mm below it, then pulls in."""
-    geo._freeze()
+    geo.freeze()
     lying, out = geo.lying_and_outward()
     bar = geo.frame[1][:, 0]
     v = geo.env.data.body("palm").xpos + geo.HOLLOW - lying
@@ -83,7 +83,7 @@ def run_episode(env, seed: int, policy_env=None, expert_factory=None) -> dict:
         done = term or trunc
         prog.append(raw.progress())
         lift.append(raw.lift_height())
-        touch.append(raw._contacts()[1])
+        touch.append(raw.contacts()[1])
         succ.append(bool(info["success"]))
         if offset_at_touch is None and touch[-1] > 0:
             offset_at_touch = hook_offset(geo)

@@ -1,6 +1,6 @@
 """Where does a policy's chatter come from? Chunk-to-chunk disagreement vs jaggedness within a chunk (a script).
 
-    python bench/diag_chunks.py --ckpt runs/x --env dexart-bucket [--episodes 5] --out results/diag_chunks_bucket.json
+    python experiments/diag_chunks.py --ckpt runs/x --env dexart-bucket [--episodes 5] --out results/experiments/diag_chunks_bucket.json
 
 Runs closed-loop episodes in process (the kf-client executor: each chunk of T actions is asked at step s
 and its first n_action_steps are executed) and keeps every chunk. In action units (the env's [-1, 1]):

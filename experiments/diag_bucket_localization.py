@@ -7,8 +7,8 @@ point follows the bucket; a policy that reads the bucket's position from the poi
 too (correlation near 1, small error); one that does not lands near an average point. Also runs the
 closed-loop success of each checkpoint on the same seeds.
 
-    python bench/diag_bucket_localization.py --ckpt checkpoints/dexart-bucket-small [--ckpt runs/x/ckpt] \
-        [--seeds 10] [--steps 70] [--episodes 20] --out results/diag_bucket_localization.json
+    python experiments/diag_bucket_localization.py --ckpt checkpoints/dexart-bucket-small [--ckpt runs/x/ckpt] \
+        [--seeds 10] [--steps 70] [--episodes 20] --out results/experiments/diag_bucket_localization.json
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """What do the consistency part's teacher terms ask of the student where NFE 1 samples? (a script)
 
-    python bench/diag_ct_targets.py --ckpt runs/x --data data/laptop.zarr --out results/diag_ct_targets.json
+    python experiments/diag_ct_targets.py --ckpt runs/x --data data/laptop.zarr --out results/experiments/diag_ct_targets.json
 
 NFE-1 sampling evaluates the student at (X_0, t = 0, dt = 1), so t' = t + dt = 1. There the terms of
 the CT slice want different things (paper Eqs. 7-10, appendix B):

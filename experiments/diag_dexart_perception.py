@@ -1,7 +1,7 @@
 """Does a dexart policy read the object's place from the point cloud, or its own past motion? (a script)
 
-    python bench/diag_dexart_perception.py --ckpt runs/laptop/ckpt --data data/laptop.zarr --env dexart-laptop \
-        --demo-seed 1000 --out results/diag_laptop_perception.json
+    python experiments/diag_dexart_perception.py --ckpt runs/laptop/ckpt --data data/laptop.zarr --env dexart-laptop \
+        --demo-seed 1000 --out results/experiments/diag_laptop_perception.json
 
 1. Probes (5-fold cross-validated ridge regression over the demonstrations' first steps) to the object's
    x, y (read from the env, reset with each demonstration's seed, ``demo_seed + i``: kf-collect's attempt
@@ -36,7 +36,7 @@ def object_xy(env_id: str, seeds, first_clouds) -> tuple[np.ndarray, list[int], 
         for s, pc in zip(seeds, first_clouds):
             obs, info = env.reset(seed=int(s))
             u = env.unwrapped
-            xy.append(np.asarray(u.data.xpos[u._inst.object_body][:2], np.float64))
+            xy.append(np.asarray(u.data.xpos[u.instance.object_body][:2], np.float64))
             inst.append(int(info.get("instance", -1)))
             err = max(err, float(np.abs(obs["point_cloud"] - pc).max()))
     finally:

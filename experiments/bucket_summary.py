@@ -1,6 +1,6 @@
-"""Collects the dexart-bucket runs on today's expert's demonstrations into results/bucket/new_expert.json.
+"""Collects the dexart-bucket runs on today's expert's demonstrations into results/experiments/bucket/new_expert.json.
 
-    python bench/bucket_summary.py [--out results/bucket/new_expert.json]
+    python experiments/bucket_summary.py [--root results/experiments/bucket] [--out results/experiments/bucket/new_expert.json]
 
 Every figure comes from a kf-eval file under results/ (its successes, episodes, seeds, NFE, and the
 checkpoint's own training record: steps, config, held-out NFE-1 MSE); each run is listed with the
@@ -20,23 +20,23 @@ import json
 import sys
 from pathlib import Path
 
-R = Path("results/bucket")
+R = Path("results/experiments/bucket")
 TRAIN = ("kf-train --data {data} --config {cfg} --steps {steps} --set model.alpha=0.8 --set train.num_threads=1 "
          "--set train.state_noise=0.15 --keep-every 2000 --name {name} --out {out}")
 WIDE = "data/dexart-bucket-wide.zarr"
 
-# run label -> how it was trained and which kf-eval files hold its figures (paths under results/bucket/)
+# run label -> how it was trained and which kf-eval files hold its figures (paths under results/experiments/bucket/)
 RUNS: dict[str, dict] = {
     "KoopmanFlow, NFE 1, 4000 steps (the ladder cell)": dict(
         cfg="small", steps=4000, name="dexart-bucket", out="runs/scale/wide", data=WIDE,
-        files={"seen": "../ladder/dexart-bucket-koopmanflow-seen", "unseen": "../ladder/dexart-bucket-koopmanflow-unseen",
-               "validation": "val/wide-expert", "NFE 5, seen": "../ladder/dexart-bucket-koopmanflow-nfe5-seen"}),
+        files={"seen": "../../ladder/dexart-bucket-koopmanflow-seen", "unseen": "../../ladder/dexart-bucket-koopmanflow-unseen",
+               "validation": "val/wide-expert", "NFE 5, seen": "../../ladder/dexart-bucket-koopmanflow-nfe5-seen"}),
     "cfm, NFE 1, 4000 steps (the ladder cell)": dict(
         cfg="small:cfm", steps=4000, name="dexart-bucket-cfm", out="runs/scale/wide-cfm", data=WIDE,
-        files={"seen": "../ladder/dexart-bucket-cfm-seen", "unseen": "../ladder/dexart-bucket-cfm-unseen"}),
+        files={"seen": "../../ladder/dexart-bucket-cfm-seen", "unseen": "../../ladder/dexart-bucket-cfm-unseen"}),
     "fm, NFE 10, 4000 steps (the ladder cell)": dict(
         cfg="small:fm", steps=4000, name="dexart-bucket-fm", out="runs/scale/wide-fm", data=WIDE,
-        files={"seen": "../ladder/dexart-bucket-fm-seen", "unseen": "../ladder/dexart-bucket-fm-unseen"}),
+        files={"seen": "../../ladder/dexart-bucket-fm-seen", "unseen": "../../ladder/dexart-bucket-fm-unseen"}),
     "KoopmanFlow, NFE 1, 8000 steps (bundled)": dict(
         cfg="small", steps=8000, name="dexart-bucket", out="runs/scale/wide-8k", data=WIDE,
         files={"seen": "8k/seen", "unseen": "8k/unseen", "validation": "val/wide-8k", "NFE 5, seen": "8k/nfe5-seen",
@@ -90,14 +90,15 @@ def summarise(root: Path = R) -> dict:
                     "unseen: kf-eval 50 episodes from seed 100000; validation: 50 from seed 300000 (for choosing, "
                     "never the evaluation seeds); success = the env's criterion at the episode's end, "
                     "ever_success_rate = at some step",
-            "made_by": "python bench/bucket_summary.py", "data": DATA, "runs": runs}
+            "made_by": "python experiments/bucket_summary.py", "data": DATA, "runs": runs}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--root", default=str(R), help="the folder of the kf-eval files")
     ap.add_argument("--out", default=str(R / "new_expert.json"))
     a = ap.parse_args(argv)
-    doc = summarise()
+    doc = summarise(Path(a.root))
     tmp = Path(a.out + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1) + "\n")
     tmp.replace(a.out)  # never a half-written summary

@@ -1,6 +1,6 @@
 """Soak: many clients through kf-router to two kf-serve replicas, one killed with -9 and restarted mid-run (a script).
 
-    python bench/soak.py [--clients 32] [--requests 1000] [--ckpt checkpoints/dexart-bucket-small] [--out results/soak.json]
+    python -m tests.reliability.soak [--clients 32] [--requests 1000] [--ckpt checkpoints/dexart-bucket-small] [--out results/reliability/soak.json]
 
 Starts kf-router on a free 127.0.0.1 port and two kf-serve replicas (A and B) in client mode behind
 it. ``--clients`` threads each open a PolicyClient (client mode, through the router; timeout 2 s, two
@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
-from _proc import free_port, stop  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
+from koopmanflow.procs import stop  # noqa: E402
+from koopmanflow.protocol.transport import free_port  # noqa: E402
 
 
 def launch(args: list[str], ready: str) -> subprocess.Popen:
@@ -51,7 +51,7 @@ def main() -> int:
     ap.add_argument("--ckpt", default=str(ROOT / "checkpoints" / "dexart-bucket-small"))
     ap.add_argument("--threads", type=int, default=1, help="torch threads per replica")
     ap.add_argument("--replay", type=int, default=500, help="requests replayed to check their actions")
-    ap.add_argument("--out", default=str(ROOT / "results" / "soak.json"))
+    ap.add_argument("--out", default=str(ROOT / "results" / "reliability" / "soak.json"))
     a = ap.parse_args()
 
     from koopmanflow.client import PolicyClient

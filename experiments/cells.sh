@@ -6,7 +6,7 @@
 # unseen instances). Runs in runs/<GROUP>/<cell>, results in results/<GROUP>/<cell>[-seen|-unseen].json.
 # Resumable: a finished stage is skipped, a cut training run continues; two lanes may run at once
 # (cells are locked), each with one training thread.
-#   GROUP=h16 CELLS="h16-dexart-bucket-koopmanflow@dexart-bucket@0 h16-metaworld-hammer-cfm@metaworld-hammer@0" scripts/cells.sh
+#   GROUP=h16 CELLS="h16-dexart-bucket-koopmanflow@dexart-bucket@0 h16-metaworld-hammer-cfm@metaworld-hammer@0" experiments/cells.sh
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false OMP_NUM_THREADS=1
@@ -15,7 +15,7 @@ CELLS=${CELLS:?set CELLS, e.g. "h16-dexart-bucket-cfm@dexart-bucket@0"}
 EPISODES=${EPISODES:-50}
 WORKERS=${WORKERS:-1}
 NICE=${NICE:-nice -n 10}
-# shellcheck source=scripts/lib.sh
+# shellcheck source=experiments/lib.sh
 source "$(dirname "$0")/lib.sh"  # stage
 mkdir -p data "runs/$GROUP" "results/$GROUP"
 

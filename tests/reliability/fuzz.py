@@ -1,9 +1,9 @@
 """Fuzz a real kf-serve with mutated act requests; every message must get exactly one coded reply (a script).
 
-    python bench/fuzz.py [--n 100000] [--ckpt checkpoints/dexart-bucket-small] [--senders 8] [--out results/fuzz.json]
+    python -m tests.reliability.fuzz [--n 100000] [--ckpt checkpoints/dexart-bucket-small] [--senders 8] [--out results/reliability/fuzz.json]
 
 Starts kf-serve on a free 127.0.0.1 port and sends ``--n`` messages from ``--senders`` threads, each
-with its own Zenoh session, through bench/wire_client.py (written from docs/protocol.md; it imports
+with its own Zenoh session, through tests/reliability/wire_client.py (written from docs/protocol.md; it imports
 nothing of this package). Each message is a valid act request for the served policy, mutated:
 
 - byte level: bits flipped, truncated, a span deleted, duplicated or overwritten, bytes inserted or
@@ -35,11 +35,11 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _proc import free_port, stop  # noqa: E402
-from wire_client import DTYPES, EXT_NDARRAY, WireClient, pack, unpack  # noqa: E402
+from koopmanflow.procs import stop  # noqa: E402
+from koopmanflow.protocol.transport import free_port  # noqa: E402
+from tests.reliability.wire_client import DTYPES, EXT_NDARRAY, WireClient, pack, unpack  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CODES = {"bad_request", "bad_shape", "non_finite", "too_large", "version", "overloaded", "internal",
          "non_finite_output"}
 
@@ -232,7 +232,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="kf-serve's torch threads")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=10.0)
-    ap.add_argument("--out", default=str(ROOT / "results" / "fuzz.json"))
+    ap.add_argument("--out", default=str(ROOT / "results" / "reliability" / "fuzz.json"))
     a = ap.parse_args()
     ep = f"tcp/127.0.0.1:{free_port()}"
     proc = start_server(a.ckpt, ep, a.threads)

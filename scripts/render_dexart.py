@@ -1,6 +1,6 @@
 """Render one frame of each dexart task to docs/dexart-<task>.png (a mid-episode frame of its expert).
 
-Usage: MUJOCO_GL=egl python bench/render_dexart.py [--out docs] [--step 150]
+Usage: MUJOCO_GL=egl python scripts/render_dexart.py [--out docs] [--step 150]
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Screenshot of the live Rerun web viewer that `kf-serve --rerun serve` hosts, with a client running.
 
-    python bench/viewer_screenshot.py [--out docs/rerun-viewer.png] [--env dexart-bucket] [--wait 40]
+    python scripts/viewer_screenshot.py [--out docs/rerun-viewer.png] [--env dexart-bucket] [--wait 40]
 
 Starts `kf-serve --rerun serve:PORT` on the bundled checkpoint (on dexart-bucket; for another env, or with
 `--ckpt random`, a random tiny checkpoint of the env's spaces, which shows the layout, not a trained
@@ -31,8 +31,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _proc import free_port, stop  # noqa: E402
+from koopmanflow.procs import stop  # noqa: E402
+from koopmanflow.protocol.transport import free_port  # noqa: E402
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
                   "--disable-default-apps", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",

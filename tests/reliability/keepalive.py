@@ -1,7 +1,7 @@
 """A Zenoh link that idles between requests: the first request after an idle gap, and how soon a
 client notices a server that died without closing (kill -9), for Zenoh's default lease and a short one.
 
-    python bench/keepalive.py [--leases 10000 2000] [--gaps 0.05 1 5 12] [--reps 3] [--out results/keepalive.json]
+    python -m tests.reliability.keepalive [--leases 10000 2000] [--gaps 0.05 1 5 12] [--reps 3] [--out results/reliability/keepalive.json]
 
 For each lease (``transport/link/tx/lease`` ms, with ``transport/link/tx/keep_alive`` 4: a keep-alive
 every lease / 4 on an idle link), the same Zenoh config on both sides: a real kf-serve of the bundled
@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _proc import free_port, stop  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
+from koopmanflow.procs import stop  # noqa: E402
+from koopmanflow.protocol.transport import free_port  # noqa: E402
 
 
 def _commit() -> str:
@@ -95,9 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--leases", type=int, nargs="+", default=[10000, 2000])
     ap.add_argument("--gaps", type=float, nargs="+", default=[0.05, 1.0, 5.0, 12.0])
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--out", default="results/keepalive.json")
+    ap.add_argument("--out", default="results/reliability/keepalive.json")
     a = ap.parse_args(argv)
-    res = {"command": " ".join(["python", "bench/keepalive.py", *(argv if argv is not None else sys.argv[1:])]),
+    res = {"command": " ".join(["python", "tests/reliability/keepalive.py", *(argv if argv is not None else sys.argv[1:])]),
            "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_before": os.getloadavg()[0],
            "link": "TCP loopback", "runs": []}
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,12 +1,10 @@
-"""Process plumbing the bench scripts share: a free loopback port and stopping a child for sure."""
+"""Child-process plumbing the benchmark and reliability scripts share: stopping a child for sure.
+(The one free loopback port helper is ``koopmanflow.protocol.transport.free_port``.)"""
 
 from __future__ import annotations
 
 import signal
 import subprocess
-
-
-from koopmanflow.protocol.transport import free_port  # noqa: E402,F401 (the one helper, re-exported)
 
 
 def stop(proc: subprocess.Popen, timeout: float = 30.0, sig: int = signal.SIGTERM) -> None:

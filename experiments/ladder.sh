@@ -8,9 +8,9 @@
 # Every stage prints how long it took here. Re-running skips finished stages, so it can be cut and resumed.
 # Two may run at once, one per core (SET="model.alpha=0.8 train.num_threads=1" in each: two 1-thread
 # runs gave 1.3x the throughput of one 2-thread run here); a cell another one holds is skipped.
-#   TASKS="metaworld-drawer-open dexart-laptop" METHODS="koopmanflow cfm fm" STEPS=3000 scripts/ladder.sh
+#   TASKS="metaworld-drawer-open dexart-laptop" METHODS="koopmanflow cfm fm" STEPS=3000 experiments/ladder.sh
 # SEED=S (> 0) trains the same cells with kf-train --seed S:
-# runs/seed<S>/<task>-<method>, results/seeds/<task>-<method>[-<instances>]-seed<S>.json; the ladder is seed 0.
+# runs/seed<S>/<task>-<method>, results/experiments/seeds/<task>-<method>[-<instances>]-seed<S>.json; the ladder is seed 0.
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false
@@ -25,13 +25,13 @@ NICE=${NICE:-nice -n 5}
 TRAIN_ARGS=${TRAIN_ARGS:-}                              # more kf-train flags, e.g. "--keep-every 1000"
 SEED=${SEED:-0}
 runs=runs/ladder results=results/ladder suffix=""
-[ "$SEED" = 0 ] || { runs=runs/seed$SEED results=results/seeds suffix=-seed$SEED; }
+[ "$SEED" = 0 ] || { runs=runs/seed$SEED results=results/experiments/seeds suffix=-seed$SEED; }
 mkdir -p data "$runs" "$results"
 
 demos_for() {  # the paper's demonstration counts: 10 for MetaWorld and Adroit, 100 for DexArt
   case "$1" in dexart-*) echo 100 ;; *) echo 10 ;; esac
 }
-# shellcheck source=scripts/lib.sh
+# shellcheck source=experiments/lib.sh
 source "$(dirname "$0")/lib.sh"  # stage
 val_demos_for() {  # held-out demonstrations: they measure the fit and train nothing
   case "$1" in dexart-*) echo 10 ;; *) echo 5 ;; esac

@@ -26,8 +26,8 @@ step (``lid_d (1 - cos q)`` in and ``lid_d sin q`` up from the closed lid's edge
 0.03) as a reference. Seeds default to 300000.., apart from kf-collect's (1000.., 5000..) and
 kf-eval's (100000..): diagnostics never look at evaluation episodes.
 
-    python bench/diag_lid_stages.py --ckpt runs/ladder/dexart-laptop-koopmanflow --episodes 30 \
-        --expert-insert 0.02 0.03 --out results/diag_laptop_stages.json
+    python experiments/diag_lid_stages.py --ckpt runs/ladder/dexart-laptop-koopmanflow --episodes 30 \
+        --expert-insert 0.02 0.03 --out results/experiments/diag_laptop_stages.json
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ class LidFrame:
     closed, and the front edge's distance from the hinge."""
 
     def __init__(self, raw):
-        d, inst = raw.data, raw._inst
+        d, inst = raw.data, raw.instance
         p = raw.params[raw.instance_index]
         lid = d.body("lid")
         q = float(d.qpos[inst.object_qadr])
@@ -78,7 +78,7 @@ class LidFrame:
 
     def edge(self) -> np.ndarray:
         """The lid's front edge now, in the same (y, z) [m]."""
-        q = float(self.raw.data.qpos[self.raw._inst.object_qadr])
+        q = float(self.raw.data.qpos[self.raw.instance.object_qadr])
         return np.array([self.lid_d * (1.0 - np.cos(q)), self.lid_d * np.sin(q)])
 
 
@@ -99,8 +99,8 @@ def run_episode(env, seed: int, policy_env=None, expert_factory=None) -> dict:
     while not done:
         obs, _, term, trunc, info = step(obs)
         done = term or trunc
-        rise.append(float(raw.data.qpos[raw._inst.object_qadr]) - q0)
-        touch.append(raw._contacts()[1])
+        rise.append(float(raw.data.qpos[raw.instance.object_qadr]) - q0)
+        touch.append(raw.contacts()[1])
         succ.append(bool(info["success"]))
         tips.append(geo.tip())
         edges.append(geo.edge())
