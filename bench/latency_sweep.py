@@ -5,7 +5,7 @@
         [--strategies replace weighted_average temporal_ensemble rtc] [--episodes 50] [--workers 2] \\
         [--wallclock-ms 0 50 100 --control-hz 20] [--out results/bench/latency_sweep.json]
 
-Cells, each kf-eval's own run (server/evaluate.py) on 50 episodes from seed 100000:
+Cells, each kf-eval's own run (koopmanflow/evaluate.py) on 50 episodes from seed 100000:
 - deterministic delays (``--delay-steps d``, the Kinetix protocol: the chunk asked at step t is usable
   at t + d while the old one runs): every task x d x strategy;
 - wall clock (``--realtime`` at ``--control-hz``) against a kf-serve with ``--inject-delay-ms MS``
@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("RERUN_ANALYTICS", "false")
-    from koopmanflow.server.evaluate import evaluate
+    from koopmanflow.evaluate import evaluate
 
     ckpts, rtc = _pairs(a.ckpt, "--ckpt"), _pairs(a.rtc_ckpt, "--rtc-ckpt")
     out = Path(a.out)

@@ -26,9 +26,9 @@ Two processes on loopback, one Zenoh session each, the same transport settings f
             WebsocketClientPolicy.infer does), in the same rounds: openpi_ws_p50_ms / openpi_ws_p99_ms
             beside the Zenoh path's act_rtt_p50_ms / act_rtt_p99_ms.
 
-    python bench/serving.py [--n 2000] [--low-latency] [--out results/bench_serving.json]
+    python bench/serving.py [--n 2000] [--low-latency] [--out results/bench/serving.json]
 
-Writes results/bench_serving.json (overhead_p50_ms, overhead_p99_ms, raw_zenoh_p50_ms,
+Writes results/bench/serving.json (overhead_p50_ms, overhead_p99_ms, raw_zenoh_p50_ms,
 batching_speedup_16, rerun_overhead_ratio, openpi_ws_p50_ms, openpi_ws_p99_ms, and the details).
 """
 
@@ -136,7 +136,7 @@ def run_server(args) -> None:
     if args.spin_only:  # one replica whose worker polls its queue (it keeps a core busy)
         servers = [PolicyServer(policy, session, ServerConfig(name="bench-spin", max_batch=16, busy_poll=True))]
     else:
-        from koopmanflow.server.telemetry import ServerTelemetry
+        from koopmanflow.telemetry.server import ServerTelemetry
         tel = ServerTelemetry(f"save:{args.rerun_dir}/bench.rrd", md)
         servers = [PolicyServer(policy, session, ServerConfig(name="bench-b16", max_batch=16)),
                    PolicyServer(policy, session, ServerConfig(name="bench-b1", max_batch=1)),

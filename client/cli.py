@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from koopmanflow.cliargs import add_arguments, arg, build
 from koopmanflow.protocol import TransportSettings
 from koopmanflow.protocol.transport import DEFAULT_ENDPOINT, add_transport_args
-from koopmanflow.rerun_io import DEFAULT_WEB_PORT
+from koopmanflow.telemetry.rerun_io import DEFAULT_WEB_PORT
 
 from .chunk import HandshakeError, PolicyError, PolicyTimeout
 from .executor import ExecutionArgs
@@ -96,7 +96,7 @@ def run_client(args: ClientArgs) -> dict:
     from .policy_client import PolicyClient
     from .runner import run_episodes
 
-    from koopmanflow.rerun_io import parse_rerun_mode
+    from koopmanflow.telemetry.rerun_io import parse_rerun_mode
 
     settings = TransportSettings(mode=args.mode, connect=list(args.connect), listen=[],
                                  config_file=args.zenoh_config, low_latency=args.low_latency,
@@ -112,7 +112,7 @@ def run_client(args: ClientArgs) -> dict:
             print(f"kf-client: {args.env} -> {client.keys.base} ({md.name}, replicas {client.live_replicas()}, "
                   f"T={md.horizon}, n_action_steps={md.n_action_steps}, n_obs_steps={md.n_obs_steps})", flush=True)
             if rerun.on:  # rerun is imported only here
-                from .telemetry import ClientTelemetry
+                from koopmanflow.telemetry.client import ClientTelemetry
                 telemetry = ClientTelemetry(rerun, name=f"{args.env} with {md.name}", web_port=args.rerun_web_port)
                 print(f"kf-client: rerun {rerun}: recording {telemetry.recording_id}, {telemetry.where}", flush=True)
             summary = run_episodes(env, client, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,

@@ -13,7 +13,7 @@ env. ``info["policy"]`` says whether the step was held by the watchdog and wheth
 (the first action of a new chunk). ``delay_steps``, ``blend`` and ``realtime`` are the executor's
 (client/executor.py): how a new chunk waits, and how it joins the one before.
 
-With ``telemetry`` (a client/telemetry.py ClientTelemetry) every step is logged to the session's Rerun
+With ``telemetry`` (a koopmanflow/telemetry/client.py ClientTelemetry) every step is logged to the session's Rerun
 recording, on a session-wide ``step`` timeline (episode e's step t is ``offset_e + t``), and each
 request carries that recording id and timeline step so the server logs its chunks beside them.
 """

@@ -67,7 +67,7 @@ class EpisodeResult:
     within_jump: float = 0.0  # mean |delta a| at the other executed steps
     within_steps: int = 0  # how many steps within_jump averages
     max_jump: float = 0.0  # the largest |delta a| of the episode
-    analysis: dict | None = None  # koopmanflow.analysis.episode_stats of the episode (with analysis_alpha)
+    analysis: dict | None = None  # koopmanflow.telemetry.analysis.episode_stats of the episode (with analysis_alpha)
 
 
 @dataclass
@@ -102,7 +102,7 @@ class RunSummary:
     late_steps: int = 0
     dropped_steps: int = 0
     analysis: dict | None = None
-    """koopmanflow.analysis.pool_stats over the episodes: v_var's correlation with the env's events, the naive
+    """koopmanflow.telemetry.analysis.pool_stats over the episodes: v_var's correlation with the env's events, the naive
     high-pass's, v_inv's Event/Away ratio (with analysis_alpha)"""
     realtime: dict | None = None
     """with --realtime: the control rate, steps that overran their period, the lead the requests left with"""
@@ -220,13 +220,13 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
                  analysis_alpha: float | None = None, seeds: list[int] | None = None) -> RunSummary:
     """Run ``episodes`` episodes (seeds seed, seed+1, ...) and summarise them.
 
-    telemetry: an optional ClientTelemetry (client/telemetry.py) that logs every step to Rerun.
+    telemetry: an optional ClientTelemetry (koopmanflow/telemetry/client.py) that logs every step to Rerun.
     delay_steps, blend: the executor's (client/executor.py).
     realtime: the env steps at a fixed rate on the client's clock (``control_hz``, default the env's own
     dt) whether or not a chunk has arrived; each request leaves early enough for the measured delay
     (``delay_lead``), and a late chunk is aligned by step index. The first chunk of an episode is
     waited for (the arm starts from rest), and the clock starts when it is there.
-    analysis_alpha: also the decomposition's analysis numbers (koopmanflow/analysis.py) from every
+    analysis_alpha: also the decomposition's analysis numbers (koopmanflow/telemetry/analysis.py) from every
     executed step's energies, the env's events and the executed actions, the naive high-pass dropping
     this share of the energy (the policy's alpha).
     seeds: the episodes' seeds, in order (default seed, seed + 1, ...; ``episodes`` is then len(seeds)).
@@ -305,7 +305,7 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         sj = seam_stats(np.stack(acts) if acts else np.zeros((0, 1)), np.array(seams), np.array(held), scale)
         stats = None
         if analysis_alpha is not None:
-            from koopmanflow.analysis import episode_stats
+            from koopmanflow.telemetry.analysis import episode_stats
 
             ts = np.array(trace_steps, np.int64)
             stats = episode_stats(np.array(trace_inv), np.array(trace_var),
@@ -349,7 +349,7 @@ def _pool_analysis(results: list[EpisodeResult]) -> dict | None:
     stats = [r.analysis for r in results if r.analysis is not None]
     if not stats:
         return None
-    from koopmanflow.analysis import pool_stats
+    from koopmanflow.telemetry.analysis import pool_stats
 
     return pool_stats(stats)
 

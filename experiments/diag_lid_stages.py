@@ -165,7 +165,7 @@ def main() -> int:
                     help="also run the expert with fingertips LO..HI m under the edge (e.g. the earlier 0.02 0.03)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
-    from koopmanflow.server.evaluate import DEFAULT_SEED, write_json
+    from koopmanflow.evaluate import DEFAULT_SEED, write_json
 
     if a.seed < DEFAULT_SEED + 10000 and a.seed + a.episodes > DEFAULT_SEED:
         ap.error(f"seeds {DEFAULT_SEED}..{DEFAULT_SEED + 9999} are kf-eval's evaluation episodes; "

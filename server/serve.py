@@ -28,7 +28,7 @@ from koopmanflow import KoopmanflowError
 from koopmanflow.cliargs import add_arguments, arg, build
 from koopmanflow.protocol import TransportSettings
 from koopmanflow.protocol.transport import DEFAULT_ENDPOINT, add_transport_args
-from koopmanflow.rerun_io import DEFAULT_WEB_PORT
+from koopmanflow.telemetry.rerun_io import DEFAULT_WEB_PORT
 
 DEFAULT_LISTEN = DEFAULT_ENDPOINT
 from .policy_server import ServerConfig  # noqa: E402
@@ -84,7 +84,7 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None, reload: threadi
     """Serve until ``stop`` is set; returns the final stats. ``on_ready(server)`` runs once serving.
     Each time ``reload`` is set (kf-serve: SIGHUP) the ``--ckpt`` checkpoint is loaded again and swapped in."""
     from koopmanflow.protocol.session import listening_on, open_session
-    from koopmanflow.rerun_io import parse_rerun_mode
+    from koopmanflow.telemetry.rerun_io import parse_rerun_mode
     from koopmanflow.protocol import Limits
     from koopmanflow.protocol.policy import request_limit
 
@@ -101,7 +101,7 @@ def serve(args: ServeArgs, stop: threading.Event, on_ready=None, reload: threadi
     settings = dataclasses.replace(settings, max_message_bytes=max(2 * limit, 1024))
     telemetry = None
     if rerun.on:
-        from .telemetry import ServerTelemetry
+        from koopmanflow.telemetry.server import ServerTelemetry
         telemetry = ServerTelemetry(rerun, policy.metadata, web_port=args.rerun_web_port)
         print(f"kf-serve: rerun {rerun}: {telemetry.where}", flush=True)
     try:

@@ -1,14 +1,14 @@
-"""koopmanflow/analysis.py: the pooled sums give kf-analyze's numbers exactly, so kf-eval's analysis
+"""koopmanflow/telemetry/analysis.py: the pooled sums give kf-analyze's numbers exactly, so kf-eval's analysis
 of the episodes it ran and kf-analyze's of a recording are one definition."""
 
 import numpy as np
 import pytest
 
-from koopmanflow.analysis import episode_stats, event_indicator, naive_highpass_energy, pool_stats
+from koopmanflow.telemetry.analysis import episode_stats, event_indicator, naive_highpass_energy, pool_stats
 
 
 def test_pooled_sums_equal_kf_analyzes_numbers_on_the_same_series():
-    from koopmanflow.server.analyze import Episode, _numbers
+    from koopmanflow.telemetry.analyze import Episode, _numbers
 
     rng = np.random.default_rng(0)
     eps, stats = [], []

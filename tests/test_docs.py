@@ -171,14 +171,14 @@ def build_parser(tool: str) -> argparse.ArgumentParser:
     elif tool == "kf-client":
         from koopmanflow.client.cli import build_parser as b
     elif tool == "kf-eval":
-        from koopmanflow.server.evaluate import build_parser as b
+        from koopmanflow.evaluate import build_parser as b
     elif tool == "kf-router":
         from koopmanflow.server.router import build_parser as b
     elif tool == "kf-collect":
         from koopmanflow.envs.collect import main
         return _parser_of_main(main)
     elif tool == "kf-analyze":
-        from koopmanflow.server.analyze import main
+        from koopmanflow.telemetry.analyze import main
         return _parser_of_main(main)
     elif tool == "kf-reload":
         from koopmanflow.client.admin import main

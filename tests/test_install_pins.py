@@ -33,7 +33,7 @@ def test_the_viz_extra_imports_with_its_numpy():
     import numpy as np
     import pyarrow as pa
 
-    from koopmanflow.rerun_io import import_rerun
+    from koopmanflow.telemetry.rerun_io import import_rerun
 
     assert int(np.__version__.split(".")[0]) >= 2
     assert pa.array(np.arange(3)).to_pylist() == [0, 1, 2]

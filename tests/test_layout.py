@@ -1,7 +1,7 @@
 """The packages' boundaries, read from their import statements: the client needs nothing of the server
 or the model; the server uses the client's episode runner, in-process source and (for kf-eval
 --serve) its PolicyClient only; the protocol imports zenoh in protocol/session.py alone and never
-torch; Rerun plumbing both sides share lives in koopmanflow/rerun_io.py."""
+torch; Rerun plumbing both sides share lives in koopmanflow/telemetry/rerun_io.py."""
 
 import ast
 from pathlib import Path
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PKG = {"protocol": "koopmanflow.protocol", "client": "koopmanflow.client", "server": "koopmanflow.server",
+PKG = {"koopmanflow/telemetry": "koopmanflow.telemetry", "protocol": "koopmanflow.protocol", "client": "koopmanflow.client", "server": "koopmanflow.server",
        "policy": "koopmanflow.policy", "envs": "koopmanflow.envs"}
 
 
@@ -45,9 +45,7 @@ ALLOWED_FROM_CLIENT = {"koopmanflow.client.runner", "koopmanflow.client.inproces
 
 @pytest.mark.parametrize("path,imps", list(modules("server")), ids=lambda x: getattr(x, "name", ""))
 def test_server_uses_only_the_clients_runner_and_in_process_source(path, imps):
-    # kf-eval also connects a PolicyClient (--serve, --connect) and shares kf-client's execution flags
-    allowed = ALLOWED_FROM_CLIENT | ({"koopmanflow.client.policy_client", "koopmanflow.client.executor"}
-                                     if path.name == "evaluate.py" else set())
+    allowed = ALLOWED_FROM_CLIENT
     used = {m.rsplit(".", 1)[0] if m.count(".") > 2 else m for m in imps if m.startswith("koopmanflow.client")}
     assert used <= allowed, f"{path.name} imports {sorted(used - allowed)} of the client"
 
@@ -61,6 +59,22 @@ def test_protocol_imports_zenoh_only_in_session_and_never_torch(path, imps):
 
 
 SCRIPT_MODULES = {p.stem for d in ("bench", "experiments", "scripts") for p in (ROOT / d).glob("*.py")}
+
+
+@pytest.mark.parametrize("path,imps", list(modules("koopmanflow/telemetry")), ids=lambda x: getattr(x, "name", ""))
+def test_telemetry_is_one_package_that_serves_both_sides(path, imps):
+    """Rerun code lives in koopmanflow/telemetry alone; the client's half needs nothing of the server or the
+    model, and rerun itself is imported inside functions only (a robot PC without the viz extra imports it)."""
+    assert not any(m.startswith(("koopmanflow.server", "koopmanflow.policy")) for m in imps), path.name
+    top = {m.split(".")[0] for node in ast.parse(path.read_text()).body if isinstance(node, (ast.Import, ast.ImportFrom))
+           for m in ([a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""])}
+    assert not top & {"rerun", "torch", "matplotlib"}, f"{path.name} imports {sorted(top & {'rerun', 'torch', 'matplotlib'})} at module level"
+
+
+def test_no_rerun_code_outside_the_telemetry_package():
+    for folder in ("protocol", "client", "server", "policy", "envs"):
+        for p in (ROOT / folder).glob("*.py"):
+            assert "import rerun" not in p.read_text(), f"{folder}/{p.name} imports rerun"
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "tests").rglob("*.py")), ids=lambda p: str(p.relative_to(ROOT)))

@@ -85,7 +85,7 @@ def test_workers_give_the_sequential_episodes_and_connect_evaluates_a_served_pol
     assert [e["seed"] for e in b["per_episode"]] == [11, 12, 13]
     assert [e["actions_sha1"] for e in a["per_episode"]] == [e["actions_sha1"] for e in b["per_episode"]]
     assert a["successes"] == b["successes"] and a["execution"]["seam_ratio"] == pytest.approx(b["execution"]["seam_ratio"])
-    # the decomposition's numbers of the episodes run (koopmanflow/analysis.py), pooled alike both ways
+    # the decomposition's numbers of the episodes run (koopmanflow/telemetry/analysis.py), pooled alike both ways
     assert a["analysis"]["steps"] == 3 * STEPS and a["analysis"]["alpha"] > 0
     for k in ("corr_v_var", "corr_naive_highpass", "event_away_ratio_v_inv"):
         assert (a["analysis"][k] is None and b["analysis"][k] is None) or a["analysis"][k] == pytest.approx(b["analysis"][k])

@@ -15,7 +15,7 @@ pytest.importorskip("torch")
 pytest.importorskip("mujoco")
 pytest.importorskip("rerun")
 
-from koopmanflow.server.analyze import analyze, read_recordings  # noqa: E402
+from koopmanflow.telemetry.analyze import analyze, read_recordings  # noqa: E402
 
 ENV_ID, STEPS, EPISODES = "dexart-bucket", 12, 2
 

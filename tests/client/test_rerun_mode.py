@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from koopmanflow.rerun_io import LogWorker, RerunMode, disable_analytics, parse_rerun_mode
+from koopmanflow.telemetry.rerun_io import LogWorker, RerunMode, disable_analytics, parse_rerun_mode
 
 
 @pytest.mark.parametrize("text, expected", [
@@ -36,7 +36,7 @@ def test_bad_modes_say_what_is_expected(text, says):
 
 
 def test_client_modules_do_not_import_rerun():
-    code = ("import sys, koopmanflow.client, koopmanflow.client.telemetry, koopmanflow.client.cli, "
+    code = ("import sys, koopmanflow.client, koopmanflow.telemetry.client, koopmanflow.client.cli, "
             "koopmanflow.client.runner, koopmanflow.client.gym_wrapper; "
             "assert not [m for m in sys.modules if m.split('.')[0] in ('rerun', 'rerun_bindings')], 'rerun imported'")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

@@ -1,8 +1,8 @@
-"""Height colouring of the client's point cloud in Rerun (client/telemetry.py)."""
+"""Height colouring of the client's point cloud in Rerun (koopmanflow/telemetry/client.py)."""
 
 import numpy as np
 
-from koopmanflow.client.telemetry import height_colors
+from koopmanflow.telemetry.client import height_colors
 
 
 def test_lowest_point_blue_highest_yellow_and_a_flat_cloud_one_colour():

@@ -10,9 +10,9 @@ from koopmanflow.protocol import ArraySpec, PolicyMetadata
 
 pytest.importorskip("rerun")
 
-from koopmanflow.client.telemetry import ClientTelemetry  # noqa: E402
-from koopmanflow.server.analyze import analyze, main, naive_highpass_energy  # noqa: E402
-from koopmanflow.server.telemetry import ServerTelemetry  # noqa: E402
+from koopmanflow.telemetry.client import ClientTelemetry  # noqa: E402
+from koopmanflow.telemetry.analyze import analyze, main, naive_highpass_energy  # noqa: E402
+from koopmanflow.telemetry.server import ServerTelemetry  # noqa: E402
 
 L, T, EVERY, A = 40, 4, 3, 3  # episode length, chunk length, query period, action dims
 EVENTS = [[10, 30], [20]]  # event steps of each episode (episode-relative), at peaks of the bin-K energy

@@ -11,7 +11,7 @@ from koopmanflow.protocol import ArraySpec, PolicyMetadata
 
 pytest.importorskip("rerun")
 
-from koopmanflow.server.telemetry import ServerTelemetry  # noqa: E402
+from koopmanflow.telemetry.server import ServerTelemetry  # noqa: E402
 
 META = PolicyMetadata(name="p", obs_spec={"agent_pos": ArraySpec((2,))}, action_dim=2, horizon=4)
 

@@ -15,8 +15,8 @@ from koopmanflow.protocol import TransportSettings
 
 pytest.importorskip("rerun")
 
-from koopmanflow.server.analyze import read_recordings  # noqa: E402
-from koopmanflow.server.telemetry import ServerTelemetry  # noqa: E402
+from koopmanflow.telemetry.analyze import read_recordings  # noqa: E402
+from koopmanflow.telemetry.server import ServerTelemetry  # noqa: E402
 
 QUERIES, EVERY = 15, 4  # a query every 4 steps, chunks of T = 8: chunks overlap on the timeline
 

@@ -1,6 +1,6 @@
 """Rerun plumbing shared by kf-client and kf-serve: the ``--rerun MODE`` flag, where recordings go,
-a logger thread and the default blueprint (the client's per-step logging is client/telemetry.py, the
-server's per-chunk logging server/telemetry.py).
+a logger thread and the default blueprint (the client's per-step logging is koopmanflow/telemetry/client.py, the
+server's per-chunk logging koopmanflow/telemetry/server.py).
 
 Modes (both commands): ``off`` (default), ``spawn`` (a local native viewer), ``serve[:PORT]`` (a gRPC
 proxy + web viewer, both bound to 127.0.0.1), ``connect[:URL]`` (stream to an existing viewer or

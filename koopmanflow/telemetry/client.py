@@ -1,7 +1,7 @@
 """The client's Rerun recording: what kf-client sees and does, step by step (ClientTelemetry).
 
 The ``--rerun MODE`` flag, outputs and the logger thread it uses are shared with the server
-(koopmanflow/rerun_io.py). rerun is imported lazily: the base install of the client has no rerun.
+(koopmanflow/telemetry/rerun_io.py). rerun is imported lazily: the base install of the client has no rerun.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from koopmanflow.rerun_io import (DEFAULT_WEB_PORT, TIMELINE, LogWorker, RerunMode, RerunOutput, default_blueprint,
+from koopmanflow.telemetry.rerun_io import (DEFAULT_WEB_PORT, TIMELINE, LogWorker, RerunMode, RerunOutput, default_blueprint,
                                   parse_rerun_mode)
 
 log = logging.getLogger("koopmanflow.telemetry")

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from koopmanflow.analysis import (DEFAULT_ALPHA, energy_mask, event_indicator, naive_highpass_energy,  # noqa: F401
+from koopmanflow.telemetry.analysis import (DEFAULT_ALPHA, energy_mask, event_indicator, naive_highpass_energy,  # noqa: F401
                                   pearson)
 _SKIP_COLUMNS = ("rerun.controls.RowId", "log_time", "log_tick", "step")
 
@@ -77,7 +77,7 @@ Recording = dict[str, Entity]  # entity path (no leading '/') -> Entity
 
 def read_recordings(paths) -> dict[str, Recording]:
     """{recording id: {entity path: Entity}} of the recordings in the .rrd files, merged by id."""
-    from koopmanflow.rerun_io import import_rerun
+    from koopmanflow.telemetry.rerun_io import import_rerun
 
     import_rerun()  # analytics off before rerun loads
     from rerun.chunk import RrdReader

@@ -28,11 +28,11 @@ from collections import OrderedDict
 
 import numpy as np
 
-from koopmanflow.rerun_io import (DEFAULT_WEB_PORT, TIMELINE, LogWorker, RerunMode, RerunOutput,
+from koopmanflow.telemetry.rerun_io import (DEFAULT_WEB_PORT, TIMELINE, LogWorker, RerunMode, RerunOutput,
                                           default_blueprint, parse_rerun_mode)
 from koopmanflow.protocol import PolicyMetadata
 
-log = logging.getLogger("koopmanflow.server.telemetry")
+log = logging.getLogger("koopmanflow.telemetry.server")
 
 
 def policy_info(meta: PolicyMetadata) -> dict:

@@ -1,5 +1,5 @@
 """The decomposition's analysis numbers, numpy only: shared by kf-analyze (Rerun recordings,
-server/analyze.py) and kf-eval (the episodes it runs, client/runner.py).
+koopmanflow/telemetry/analyze.py) and kf-eval (the episodes it runs, client/runner.py).
 
 Definitions (ours; the paper gives none in closed form), per episode:
 - event indicator: 1 at steps within +-``window`` (2) control steps of an env event, else 0;

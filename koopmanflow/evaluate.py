@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from koopmanflow.analysis import DEFAULT_ALPHA
+from koopmanflow.telemetry.analysis import DEFAULT_ALPHA
 from koopmanflow.cliargs import add_arguments, arg, build
 from koopmanflow.client.executor import ExecutionArgs
 from koopmanflow.protocol.transport import free_port
@@ -115,7 +115,7 @@ def _open_source(where: dict):
         return PolicyClient.connect(where.get("key"), settings=TransportSettings(
             mode=where.get("mode", "peer"), connect=list(where["connect"]), listen=[]), timeout=5.0,
             connect_timeout=60.0)
-    from .local_policy import LocalPolicy
+    from koopmanflow.server.local_policy import LocalPolicy
 
     from koopmanflow.client.inprocess import InProcessSource
 
@@ -281,7 +281,7 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
                       "max_jump": summary.max_jump, "mean_time_to_success": summary.mean_time_to_success,
                       "late_steps": summary.late_steps, "dropped_steps": summary.dropped_steps},
         "analysis": {**(summary.analysis or {}), "alpha": run_kw["analysis_alpha"], "window": 2,
-                     "definitions": "koopmanflow/analysis.py (the numbers kf-analyze reads from recordings)"},
+                     "definitions": "koopmanflow/telemetry/analysis.py (the numbers kf-analyze reads from recordings)"},
         "per_episode": per,
     }
 
