@@ -11,16 +11,16 @@
 #   dmd_identity  no DMD (K_loc = I)
 # and the NFE sweep 2, 5, 10 of the full run (NFE 1 is its own row). Runs in runs/ablation/<task>-<variant>, results in
 # results/experiments/ablation/<task>-<variant>.json (nfe<K> for the sweep). Resumable: finished stages are skipped.
+# Each variant is a named experiment (policy/config.py): ablation-<variant>, or ablation-dexart-<variant>
+# on a dexart task (its state noise), at STEPS, the task's ladder budget.
 #   TASK=metaworld-lever-pull STEPS=1500 experiments/ablations.sh
-#   TASK=dexart-laptop STEPS=4000 SET="model.alpha=0.8 train.state_noise=0.15" experiments/ablations.sh
+#   TASK=dexart-laptop STEPS=4000 experiments/ablations.sh
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false
 TASK=${TASK:-metaworld-lever-pull}
 STEPS=${STEPS:-1500}
 EPISODES=${EPISODES:-50}
-CONFIG=${CONFIG:-small}
-SET=${SET:-"model.alpha=0.8"}
 VARIANTS=${VARIANTS:-"full dec mlp_readout no_reg no_ct dmd_advance dmd_identity"}
 NFES=${NFES-"2 5 10"}  # NFE 1 is the full row itself
 NICE=${NICE:-nice -n 5}
@@ -33,18 +33,7 @@ inst=(); case "$TASK" in dexart-*) inst=(--instances seen) ;; esac
 
 # shellcheck source=experiments/lib.sh
 source "$(dirname "$0")/lib.sh"  # stage
-variant_args() {  # the config and --set flags of a variant
-  case "$1" in
-    full) echo "$CONFIG" ;;
-    dec) echo "$CONFIG --set train.use_decoupled=true --set train.lambda_dec=0.5" ;;
-    mlp_readout) echo "$CONFIG:mlp_readout" ;;
-    no_reg) echo "$CONFIG --set train.use_reg=false" ;;
-    no_ct) echo "$CONFIG --set train.use_ct=false" ;;
-    dmd_advance) echo "$CONFIG --set model.dmd_step=advance" ;;
-    dmd_identity) echo "$CONFIG --set model.dmd_step=identity" ;;
-    *) echo "unknown variant $1" >&2; exit 2 ;;
-  esac
-}
+family=""; case "$TASK" in dexart-*) family=dexart- ;; esac
 
 for v in $VARIANTS; do
   run=runs/ablation/$TASK-$v
@@ -54,13 +43,9 @@ for v in $VARIANTS; do
   if [ "$v" = full ] && [ -f "runs/ladder/$TASK-koopmanflow/done" ] && [ ! -e "$run" ]; then
     ln -s "../ladder/$TASK-koopmanflow" "$run"  # the ladder's cell is the full model at this budget
   fi
-  read -r cfg extra <<< "$(variant_args "$v")"
-  sets=(); for s in $SET; do sets+=(--set "$s"); done
-  # shellcheck disable=SC2206
-  extra_args=($extra)
   if [ ! -f "$run/done" ]; then
-    stage "train $TASK $v" $NICE "$BIN/kf-train" --data "$data" --val-data "$val" --config "$cfg" --steps "$STEPS" "${sets[@]}" \
-      "${extra_args[@]}" --name "$TASK-$v" --out "$run" --no-progress
+    stage "train $TASK $v" $NICE "$BIN/kf-train" --experiment "ablation-$family$v" --data "$data" --val-data "$val" \
+      --steps "$STEPS" --name "$TASK-$v" --out "$run" --no-progress
     touch "$run/done"
   fi
   out=results/experiments/ablation/$TASK-$v.json

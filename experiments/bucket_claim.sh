@@ -11,7 +11,7 @@
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false OMP_NUM_THREADS=1
-STEPS=${STEPS:-4000}
+STEPS=${STEPS:-}  # empty: the experiments' own 4000
 EPISODES=${EPISODES:-50}
 NICE=${NICE:-nice -n 10}
 CELLS=${CELLS:-"koopmanflow-seed0 cfm-seed0 koopmanflow-seed1 cfm-seed1 koopmanflow-seed2 cfm-seed2 mlp_readout-seed0 dmd_identity-seed0"}
@@ -38,20 +38,15 @@ done
 
 for cell in $CELLS; do
   method=${cell%-seed*} seed=${cell##*-seed}
-  cfg=small sets=(--set model.alpha=0.8 --set train.state_noise=0.15 --set train.num_threads=1)
-  case "$method" in
-    koopmanflow) ;;
-    dmd_identity) sets+=(--set model.dmd_step=identity) ;;
-    *) cfg=small:$method ;;
-  esac
+  steps=(); [ -z "$STEPS" ] || steps=(--steps "$STEPS")
   run=$runs/$cell
   if stale_lock "$run.lock"; then rm -rf "$run.lock"; fi  # a lane that was stopped (the session ended)
   if ! mkdir "$run.lock" 2>/dev/null; then echo "== skip $cell: another lane holds it"; continue; fi
   echo $$ > "$run.lock/pid"
   trap 'rm -rf "$run.lock"' EXIT
   if [ ! -f "$run/done" ]; then
-    stage "train $cell" $NICE "$BIN/kf-train" --data "$data" --val-data "$val" --config "$cfg" --steps "$STEPS" \
-      "${sets[@]}" --seed "$seed" --name dexart-bucket --out "$run" --no-progress
+    stage "train $cell" $NICE "$BIN/kf-train" --experiment "bucket-claim-$method" --data "$data" --val-data "$val" \
+      "${steps[@]}" --seed "$seed" --name dexart-bucket --out "$run" --no-progress
     touch "$run/done"
   fi
   for inst in seen unseen; do

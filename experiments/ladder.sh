@@ -6,9 +6,11 @@
 #   2. kf-train each method on every demonstration (runs/ladder/<task>-<method>; resumable: a cut run continues)
 #   3. kf-eval the run's last checkpoint, 50 episodes from seed 100000 (results/ladder/<task>-<method>.json)
 # Every stage prints how long it took here. Re-running skips finished stages, so it can be cut and resumed.
-# Two may run at once, one per core (SET="model.alpha=0.8 train.num_threads=1" in each: two 1-thread
+# Each cell trains a named experiment (policy/config.py): ladder-dexart-<method> on dexart tasks,
+# ladder-metaworld-<method> on the others (adroit-door included), at that experiment's budget unless
+# STEPS is set. Two may run at once, one per core (the experiments train one thread each: two 1-thread
 # runs gave 1.3x the throughput of one 2-thread run here); a cell another one holds is skipped.
-#   TASKS="metaworld-drawer-open dexart-laptop" METHODS="koopmanflow cfm fm" STEPS=3000 experiments/ladder.sh
+#   TASKS="metaworld-drawer-open dexart-laptop" METHODS="koopmanflow cfm fm" experiments/ladder.sh
 # SEED=S (> 0) trains the same cells with kf-train --seed S:
 # runs/seed<S>/<task>-<method>, results/experiments/seeds/<task>-<method>[-<instances>]-seed<S>.json; the ladder is seed 0.
 set -euo pipefail
@@ -16,11 +18,8 @@ BIN=${BIN:-.venv/bin}
 export MUJOCO_GL=${MUJOCO_GL:-egl} RERUN_ANALYTICS=false
 TASKS=${TASKS:-"metaworld-drawer-open metaworld-door-open metaworld-button-press-topdown metaworld-plate-slide metaworld-window-open metaworld-lever-pull dexart-laptop adroit-door"}
 METHODS=${METHODS:-"koopmanflow cfm fm"}
-CONFIG=${CONFIG:-small}
-STEPS=${STEPS:-3000}
+STEPS=${STEPS:-}                                         # empty: each experiment's own budget
 EPISODES=${EPISODES:-50}
-SET=${SET:-"model.alpha=0.8"}                           # every task (docs/model.md: T = 4 needs alpha 0.8)
-SET_DEXART=${SET_DEXART:-"train.state_noise=0.15"}      # dexart's absolute base targets (docs/training.md)
 NICE=${NICE:-nice -n 5}
 TRAIN_ARGS=${TRAIN_ARGS:-}                              # more kf-train flags, e.g. "--keep-every 1000"
 SEED=${SEED:-0}
@@ -45,18 +44,17 @@ for task in $TASKS; do
   [ -d "$val" ] || stage "collect $task (held out)" $NICE "$BIN/kf-collect" --env "$task" \
     --episodes "$(val_demos_for "$task")" --out "$val" --seed 5000
   for method in $METHODS; do
-    cfg=$CONFIG; [ "$method" = koopmanflow ] || cfg=$CONFIG:$method
+    exp=ladder-metaworld-$method; case "$task" in dexart-*) exp=ladder-dexart-$method ;; esac
+    steps=(); [ -z "$STEPS" ] || steps=(--steps "$STEPS")
     run=$runs/$task-$method
-    sets=(); for s in $SET; do sets+=(--set "$s"); done
-    case "$task" in dexart-*) for s in $SET_DEXART; do sets+=(--set "$s"); done ;; esac
     mkdir -p "$(dirname "$run")"
     if ! mkdir "$run.lock" 2>/dev/null; then  # another ladder.sh is on this cell
       echo "== skip $task $method: $run.lock is held by another ladder.sh"; continue
     fi
     trap 'rmdir "$run.lock" 2>/dev/null || true' EXIT
     if [ ! -f "$run/done" ]; then
-      stage "train $task $method" $NICE "$BIN/kf-train" --data "$data" --val-data "$val" --config "$cfg" --steps "$STEPS" \
-        "${sets[@]}" --seed "$SEED" --name "$task-$method$suffix" --out "$run" --no-progress $TRAIN_ARGS
+      stage "train $task $method" $NICE "$BIN/kf-train" --experiment "$exp" --data "$data" --val-data "$val" \
+        "${steps[@]}" --seed "$SEED" --name "$task-$method$suffix" --out "$run" --no-progress $TRAIN_ARGS
       touch "$run/done"
     fi
     insts=seen; case "$task" in dexart-*) insts="seen unseen" ;; esac

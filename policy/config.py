@@ -387,6 +387,8 @@ def _experiments() -> dict[str, Experiment]:
     for v, (cfg, extra) in ablations.items():
         out.append(Experiment(f"ablation-{v}", cfg, (*_T4, *extra), None, "",
                               "an ablation of experiments/ablations.sh (the task's ladder budget: --steps)"))
+        out.append(Experiment(f"ablation-dexart-{v}", cfg, (*_DEXART, *extra), None, "",
+                              "an ablation of experiments/ablations.sh on a dexart task (the ladder budget: --steps)"))
     # T = 16, 8 executed (issue-tracked recipe: the paper's horizon for RoboTwin, 8 of 16 executed so that
     # delays up to 8 steps leave every chunk its part): the readouts that make K_loc predict, against cfm
     h16 = {"koopmanflow": ("small-h16", ()), "forecast": ("small-h16", ("model.dmd_step=forecast",)),

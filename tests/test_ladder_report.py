@@ -118,6 +118,24 @@ def test_the_ladder_scripts_parse():
         assert subprocess.run(["bash", "-n", str(ROOT / s)]).returncode == 0, s
 
 
+def _default(script: str, var: str) -> list[str]:
+    """The words of ``VAR=${VAR:-"..."}`` in an experiment script."""
+    line = next(ln for ln in (ROOT / "experiments" / script).read_text().splitlines() if ln.startswith(f"{var}=${{{var}:-"))
+    return line.split(":-", 1)[1].split("}", 1)[0].strip('"').split()
+
+
+def test_the_experiment_scripts_name_experiments_not_set_strings():
+    from koopmanflow.policy.config import EXPERIMENTS
+
+    for script in ("ladder.sh", "ablations.sh", "bucket_claim.sh", "cells.sh"):
+        code = [ln for ln in (ROOT / "experiments" / script).read_text().splitlines() if not ln.lstrip().startswith("#")]
+        assert not [ln for ln in code if "--set" in ln or "--config" in ln], script
+    names = {f"ladder-{fam}-{m}" for fam in ("metaworld", "dexart") for m in _default("ladder.sh", "METHODS")}
+    names |= {f"ablation-{fam}{v}" for fam in ("", "dexart-") for v in _default("ablations.sh", "VARIANTS")}
+    names |= {"bucket-claim-" + c.rsplit("-seed", 1)[0] for c in _default("bucket_claim.sh", "CELLS")}
+    assert names - set(EXPERIMENTS) == set()
+
+
 def test_the_bucket_summary_is_the_result_files(tmp_path):
     """experiments/bucket_summary.py: each figure and held-out MSE from its kf-eval file; a missing file is left
     out; the committed results/experiments/bucket/new_expert.json is what the script makes from the committed files."""
