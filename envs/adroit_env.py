@@ -94,15 +94,8 @@ class AdroitEnv(CameraSimEnv, gymnasium.Env):
     ) -> None:
         if task not in _TASKS:
             raise ValueError(f"unknown Adroit task {task!r}; expected one of {sorted(_TASKS)}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array'; got {render_mode!r}")
-        if int(horizon) < 1:
-            raise ValueError(f"horizon must be >= 1; got {horizon}")
+        self._configure(render_mode, horizon, None, terminate_on_success, image)
         self.task = task
-        self.render_mode = render_mode
-        self.max_episode_steps = int(horizon)
-        self.terminate_on_success = bool(terminate_on_success)
-        self.image = bool(image)
 
         self.sim = _inner_env_class(task)()  # the gymnasium-robotics env (privileged state lives here)
         model = self.sim.model
@@ -125,14 +118,7 @@ class AdroitEnv(CameraSimEnv, gymnasium.Env):
             pinch_groups=[geoms_of(model, thumb), geoms_of(model, fingers)],
         )
 
-        lo, hi = (np.asarray(v, np.float32) for v in WORKSPACE)
-        obs_spaces: dict[str, spaces.Space] = {
-            "agent_pos": spaces.Box(-np.inf, np.inf, (model.nu,), np.float32),
-            "point_cloud": spaces.Box(np.tile(lo, (num_points, 1)), np.tile(hi, (num_points, 1)), dtype=np.float32),
-        }
-        if self.image:
-            obs_spaces["image"] = spaces.Box(0, 255, (84, 84, 3), np.uint8)
-        self.observation_space = spaces.Dict(obs_spaces)
+        self.observation_space = self._observation_space(model.nu, num_points, WORKSPACE)
         self.action_space = spaces.Box(-1.0, 1.0, (model.nu,), np.float32)
         self._t = 0
         self._needs_reset = True

@@ -156,18 +156,11 @@ class MetaWorldEnv(CameraSimEnv, gymnasium.Env):
                 f"unknown MetaWorld task {task!r}; expected one of the 50 v3 task names without "
                 f"'-v3' (close: {close or 'none'}), e.g. 'assembly'"
             )
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array'; got {render_mode!r}")
-        if not 1 <= int(horizon) <= MAX_PATH_LENGTH:
-            raise ValueError(f"horizon must be in 1..{MAX_PATH_LENGTH}; got {horizon}")
+        self._configure(render_mode, horizon, MAX_PATH_LENGTH, terminate_on_success, image)
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
         self.task = task
         self.instruction = INSTRUCTIONS[task]
-        self.render_mode = render_mode
-        self.max_episode_steps = int(horizon)
-        self.terminate_on_success = bool(terminate_on_success)
-        self.image = bool(image)
 
         mw = ALL_V3_ENVIRONMENTS[f"{task}-v3"]()
         # Goal-observable, seeded random resets without MetaWorld's pickled Task objects.
@@ -204,14 +197,7 @@ class MetaWorldEnv(CameraSimEnv, gymnasium.Env):
         )
         self._sites = [model.site("leftEndEffector").id, model.site("rightEndEffector").id]
 
-        lo, hi = (np.asarray(v, np.float32) for v in WORKSPACE)
-        obs_spaces: dict[str, spaces.Space] = {
-            "agent_pos": spaces.Box(-np.inf, np.inf, (9,), np.float32),
-            "point_cloud": spaces.Box(np.tile(lo, (num_points, 1)), np.tile(hi, (num_points, 1)), dtype=np.float32),
-        }
-        if self.image:
-            obs_spaces["image"] = spaces.Box(0, 255, (84, 84, 3), np.uint8)
-        self.observation_space = spaces.Dict(obs_spaces)
+        self.observation_space = self._observation_space(9, num_points, WORKSPACE)
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.mw_obs = np.zeros(39)
         self._t = 0

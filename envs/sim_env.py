@@ -10,6 +10,8 @@ and data (``_sim_model_data``), closes its own simulation (``_close_sim``), and 
 from __future__ import annotations
 
 import mujoco
+import numpy as np
+from gymnasium import spaces
 
 from koopmanflow.envs.camera import prepare_model_for_offscreen
 
@@ -18,6 +20,29 @@ FRAME_SIZE = (240, 320)  # render(): height, width
 
 class CameraSimEnv:
     render_camera: str = ""
+
+    def _configure(self, render_mode: str | None, horizon: int, max_horizon: int | None,
+                   terminate_on_success: bool, image: bool) -> None:
+        """Check and keep the constructor arguments every such env takes (a clear error for a bad one)."""
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array'; got {render_mode!r}")
+        if int(horizon) < 1 or (max_horizon is not None and int(horizon) > max_horizon):
+            raise ValueError(f"horizon must be in 1..{max_horizon or 'any'}; got {horizon}")
+        self.render_mode = render_mode
+        self.max_episode_steps = int(horizon)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.image = bool(image)
+
+    def _observation_space(self, state_dim: int, num_points: int, workspace) -> spaces.Dict:
+        """agent_pos (state_dim), point_cloud (num_points x 3 inside ``workspace``), and image when asked."""
+        lo, hi = (np.asarray(v, np.float32) for v in workspace)
+        obs: dict[str, spaces.Space] = {
+            "agent_pos": spaces.Box(-np.inf, np.inf, (state_dim,), np.float32),
+            "point_cloud": spaces.Box(np.tile(lo, (num_points, 1)), np.tile(hi, (num_points, 1)), dtype=np.float32),
+        }
+        if self.image:
+            obs["image"] = spaces.Box(0, 255, (84, 84, 3), np.uint8)
+        return spaces.Dict(obs)
 
     def _sim_model_data(self):
         raise NotImplementedError

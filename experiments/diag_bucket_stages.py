@@ -32,18 +32,15 @@ from pathlib import Path
 import numpy as np
 
 from koopmanflow.envs.dexart_experts import BucketExpert
+from episodes import first_stages, start_episode  # experiments/episodes.py
 
 STAGES = ("no_touch", "no_swing", "no_upright", "no_lift", "dropped", "success")
 
 
 def classify(progress: np.ndarray, lift: np.ndarray, touch: np.ndarray, success: np.ndarray) -> str:
     """The first stage an episode did not reach (see the module docstring)."""
-    if success[-1]:
-        return "success"
-    if success.any():
-        return "dropped"
-    if not touch.any():
-        return "no_touch"
+    if (first := first_stages(touch, success)) is not None:
+        return first
     if progress.max() <= 0.3:
         return "no_swing"
     if progress.max() <= 0.7:
@@ -64,14 +61,7 @@ def hook_offset(geo) -> list[float]:
 
 def run_episode(env, seed: int, policy_env=None, expert_factory=None) -> dict:
     """One episode; per-step bail progress, lift, finger parts on the bail, success."""
-    if policy_env is not None:
-        obs, _ = policy_env.reset(seed=seed)
-        step = lambda obs: policy_env.step()  # noqa: E731
-    else:
-        obs, _ = env.reset(seed=seed)
-        ex = expert_factory(env, seed)
-        ex.reset()
-        step = lambda obs: env.step(ex.act(obs))  # noqa: E731
+    obs, step = start_episode(env, seed, policy_env, expert_factory)
     raw = env.unwrapped
     geo = BucketExpert(raw, seed)  # geometry only: where the bail lies and where the hook's hollow is
     geo.reset()

@@ -40,18 +40,16 @@ from collections import Counter
 
 import numpy as np
 
+from episodes import first_stages, start_episode  # experiments/episodes.py
+
 STAGES = ("no_touch", "no_open", "no_finish", "dropped", "success")
 OPENED = 0.1  # rad above the start angle that counts as "raised"
 
 
 def classify(q_rise: np.ndarray, touch: np.ndarray, success: np.ndarray) -> str:
     """The first stage an episode did not reach (see the module docstring)."""
-    if success[-1]:
-        return "success"
-    if success.any():
-        return "dropped"
-    if not touch.any():
-        return "no_touch"
+    if (first := first_stages(touch, success)) is not None:
+        return first
     return "no_open" if q_rise.max() <= OPENED else "no_finish"
 
 
@@ -83,14 +81,7 @@ class LidFrame:
 
 
 def run_episode(env, seed: int, policy_env=None, expert_factory=None) -> dict:
-    if policy_env is not None:
-        obs, _ = policy_env.reset(seed=seed)
-        step = lambda obs: policy_env.step()  # noqa: E731
-    else:
-        obs, _ = env.reset(seed=seed)
-        ex = expert_factory(env, seed)
-        ex.reset()
-        step = lambda obs: env.step(ex.act(obs))  # noqa: E731
+    obs, step = start_episode(env, seed, policy_env, expert_factory)
     raw = env.unwrapped
     geo = LidFrame(raw)
     q0 = raw.start_q

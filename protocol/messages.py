@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -71,32 +71,31 @@ def _safe_id(x: Any) -> int | str | None:
     return None
 
 
-def _opt_int(msg: Mapping, key: str, lo: int, hi: int, rid) -> int | None:
+def _optional(msg: Mapping, key: str, rid, ok: Callable[[Any], bool], expected: str):
+    """``msg[key]``, or None when it is missing or nil; a BAD_REQUEST naming ``expected`` when ``ok`` fails."""
     x = msg.get(key)
     if x is None:
         return None
-    if isinstance(x, bool) or not isinstance(x, int) or not lo <= x <= hi:
-        raise ProtocolError(BAD_REQUEST, f"field {key!r} must be an integer in [{lo}, {hi}] or nil, got {x!r}", rid)
+    if not ok(x):
+        got = repr(x) if len(repr(x)) <= 60 else repr(x)[:57] + "..."  # a request's string may be long
+        raise ProtocolError(BAD_REQUEST, f"field {key!r} must be {expected} or nil, got {got}", rid)
     return x
+
+
+def _opt_int(msg: Mapping, key: str, lo: int, hi: int, rid) -> int | None:
+    return _optional(msg, key, rid, lambda x: not isinstance(x, bool) and isinstance(x, int) and lo <= x <= hi,
+                     f"an integer in [{lo}, {hi}]")
 
 
 def _opt_str(msg: Mapping, key: str, rid) -> str | None:
-    x = msg.get(key)
-    if x is None:
-        return None
-    if not isinstance(x, str) or len(x) > MAX_ID_CHARS:
-        raise ProtocolError(BAD_REQUEST, f"field {key!r} must be a string of at most {MAX_ID_CHARS} chars or nil", rid)
-    return x
+    return _optional(msg, key, rid, lambda x: isinstance(x, str) and len(x) <= MAX_ID_CHARS,
+                     f"a string of at most {MAX_ID_CHARS} chars")
 
 
 def _opt_age(msg: Mapping, key: str, rid) -> float | None:
-    x = msg.get(key)
-    if x is None:
-        return None
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not 0 <= x <= MAX_OBS_AGE_MS:
-        raise ProtocolError(BAD_REQUEST, f"field {key!r} must be a number of milliseconds in [0, {MAX_OBS_AGE_MS:g}] "
-                                         f"or nil, got {x!r}", rid)
-    return float(x)
+    x = _optional(msg, key, rid, lambda x: not isinstance(x, bool) and isinstance(x, (int, float)) and 0 <= x <= MAX_OBS_AGE_MS,
+                  f"a number of milliseconds in [0, {MAX_OBS_AGE_MS:g}]")
+    return None if x is None else float(x)
 
 
 @dataclass
