@@ -48,6 +48,7 @@ from koopmanflow.policy.dataset import ReplayBuffer, SequenceSampler
 from koopmanflow.policy.ema import EMA
 from koopmanflow.policy.model import KoopmanFlowNet
 from koopmanflow.policy.normalizer import Normalizer
+from koopmanflow.policy.shortcuts import Shortcuts
 from koopmanflow.policy.train import LossModule, make_optimizer, train, train_step
 
 SHAPES = {"dexart-bucket": (30, 30), "metaworld": (9, 4)}  # (state dim, action dim); 512 points each
@@ -85,10 +86,10 @@ class Variant:
         torch.manual_seed(seed)
         self.sampler = SequenceSampler(buf, np.arange(buf.n_episodes), mc.n_obs_steps, mc.horizon)
         self.norm = Normalizer.fit({k: v[::10] for k, v in buf.data.items()})
-        self.model = KoopmanFlowNet(mc, buf.obs_spec(), buf.action_dim).train().set_training_shortcuts(shortcuts)
+        self.model = KoopmanFlowNet(mc, buf.obs_spec(), buf.action_dim, shortcuts=Shortcuts.training(shortcuts)).train()
         self.model.freeze_frequency_masks()  # the steady state of a run: the mask frozen after its warm-up
         self.ema = EMA(self.model, self.tc.ema_max_decay, self.tc.ema_power, fused=shortcuts)
-        self.ema.model.set_teacher_shortcuts(shortcuts)  # as kf-train sets its teacher
+        self.ema.model.set_shortcuts(Shortcuts.teacher(shortcuts))  # as kf-train sets its teacher
         self.opt = make_optimizer(self.model, self.tc)
         self.loss_mod = LossModule(self.model, compiled=compiled)
         self.step = 0

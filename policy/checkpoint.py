@@ -26,6 +26,7 @@ from safetensors.torch import load_file, save_file
 from .config import model_config_from_dict, to_dict
 from .model import KoopmanFlowNet
 from .normalizer import Normalizer
+from .shortcuts import Shortcuts
 
 FORMAT = "koopmanflow-checkpoint"
 FORMAT_VERSION = 1
@@ -161,7 +162,8 @@ def read_config(path: str | Path) -> dict[str, Any]:
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[KoopmanFlowNet, dict[str, Any]]:
-    """Load and verify a checkpoint; returns the model in eval mode and its config dict."""
+    """Load and verify a checkpoint; returns the model in eval mode, on the serving path
+    (``Shortcuts.serving()``), and its config dict."""
     path = resolve(path)
     cfg = read_config(path)
     wf = path / WEIGHTS
@@ -170,7 +172,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[KoopmanFlowN
         raise CheckpointError(f"{wf} does not match the SHA-256 recorded in {CONFIG}: the weights are corrupt or truncated")
     try:
         mcfg = model_config_from_dict(cfg["model"])
-        model = KoopmanFlowNet(mcfg, cfg["obs_spec"], int(cfg["action_dim"]))
+        model = KoopmanFlowNet(mcfg, cfg["obs_spec"], int(cfg["action_dim"]), shortcuts=Shortcuts.serving())
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path / CONFIG}: cannot build the model from it ({e})") from e
     try:

@@ -206,7 +206,8 @@ class TrainConfig:
     shortcuts: bool = True
     """exact rearrangements of the training step (the same values and gradients up to float rounding):
     selected-point backward in the point-cloud encoder, value-last cross-attention, the teacher's two
-    evaluations in one batched call, fused AdamW. false: the plain computation (for checking)."""
+    evaluations in one batched call, fused AdamW; the model's own are ``Shortcuts.training`` (the student)
+    and ``Shortcuts.teacher`` (the EMA teacher), policy/shortcuts.py. false: the plain computation (for checking)."""
     compile: bool | str = False
     """torch.compile the encoders and the velocity field of the student and the EMA teacher for the
     training step (validation and checkpoints stay eager). true | false | auto (`small`): compile when

@@ -11,38 +11,10 @@ QK-Norm (RMS-normalised queries and keys) bounds the attention logits (Sec. 3.1,
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-
-class FactoredTokens(NamedTuple):
-    """Observation tokens with the point tokens left unprojected (training; the point-cloud encoder's
-    ``factored``): the tokens are ``dense`` (B, Ld, D) (or None) followed by feat W^T + b, with the point
-    features feat (B, Lp, C) and the encoder's linear token projection W (D, C), b (D). The
-    cross-attention, linear in its context up to the softmax, folds W and b into its own key and value
-    maps (``Attention._cross_value_last``); cross-attention has no position along its keys, so the
-    order of the tokens does not matter."""
-    dense: torch.Tensor | None
-    feat: torch.Tensor
-    weight: torch.Tensor
-    bias: torch.Tensor
-
-    def materialize(self) -> torch.Tensor:
-        """The tokens as one (B, L, D) tensor, as the unfactored encoder returns them."""
-        pts = F.linear(self.feat, self.weight, self.bias)
-        return pts if self.dense is None else torch.cat([self.dense, pts], dim=1)
-
-    def repeat(self, k: int) -> "FactoredTokens":
-        """k copies stacked along the batch (the teacher's batched evaluations)."""
-        return FactoredTokens(None if self.dense is None else torch.cat([self.dense] * k), torch.cat([self.feat] * k),
-                              self.weight, self.bias)
-
-
-def repeat_tokens(tok: "torch.Tensor | FactoredTokens", k: int) -> "torch.Tensor | FactoredTokens":
-    return tok.repeat(k) if isinstance(tok, FactoredTokens) else torch.cat([tok] * k)
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -106,7 +78,11 @@ class QKNorm(nn.Module):
 
 
 class Attention(nn.Module):
-    """Multi-head attention; self (RoPE on q, k) or cross (to observation tokens), with QK-Norm."""
+    """Multi-head attention; self (RoPE on q, k) or cross (to observation tokens), with QK-Norm (Sec. 3.1):
+    softmax(QKNorm(q) QKNorm(k)^T / sqrt(hd)) v per head, q from the action tokens, k and v from the
+    action tokens (self) or the observation tokens (cross). This is the plain computation; policy/fast.py
+    holds rearrangements of it (the same function of the same parameters) that a model takes where it
+    is set up (policy/shortcuts.py)."""
 
     def __init__(self, D: int, heads: int, cross: bool):
         super().__init__()
@@ -116,85 +92,22 @@ class Attention(nn.Module):
         self.q_norm = QKNorm(self.hd)
         self.k_norm = QKNorm(self.hd)
         self.out = nn.Linear(D, D)
-        self.value_last = True  # training: the rearranged cross-attention (see _cross_value_last)
-        self.value_last_eval = False  # also in eval mode (the EMA teacher in training; not inference)
-        self.explicit_self = True  # training: self-attention over the T action tokens written out (_self_explicit)
 
-    def forward(self, x: torch.Tensor, ctx: "torch.Tensor | FactoredTokens | None" = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, T, D) the action tokens; ctx (B, L, D) the observation tokens (cross only)."""
         B, T, D = x.shape
-        if self.cross:
-            factored = isinstance(ctx, FactoredTokens)
-            if self.value_last and (self.training or self.value_last_eval) and (factored or ctx.shape[1] > T):
-                return self._cross_value_last(x, ctx)
-            if factored:
-                ctx = ctx.materialize()
         src = ctx if self.cross else x
         q = self.q(x).view(B, T, self.h, self.hd).transpose(1, 2)
         k, v = self.kv(src).view(B, src.shape[1], 2, self.h, self.hd).permute(2, 0, 3, 1, 4)
         q, k = self.q_norm(q), self.k_norm(k)
         if not self.cross:
             q, k = rope(q), rope(k)
-            if self.explicit_self and self.value_last and (self.training or self.value_last_eval):
-                return self.out(self._self_explicit(q, k, v).transpose(1, 2).reshape(B, T, D))
-        y = F.scaled_dot_product_attention(q, k, v)
-        return self.out(y.transpose(1, 2).reshape(B, T, D))
+        return self.out(self.attend(q, k, v).transpose(1, 2).reshape(B, T, D))
 
     @staticmethod
-    def _self_explicit(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """softmax(q k^T / sqrt(hd)) v written out: the function of scaled_dot_product_attention. In
-        training, over the T = horizon action tokens, the (T x T) logits are tiny and the compiled step
-        fuses them with the ops around them; the fused kernel's forward and backward took ~8% of a
-        ``small`` step on 2 CPU cores (148 against 136 ms at batch 128, measured in one process)."""
-        return (q @ k.transpose(-1, -2) * q.shape[-1] ** -0.5).softmax(dim=-1) @ v
-
-    def _cross_value_last(self, x: torch.Tensor, ctx: "torch.Tensor | FactoredTokens") -> torch.Tensor:
-        """The same cross-attention, rearranged for a large batch of T action tokens attending to
-        L >> T observation tokens (training, where the L x D x 2D key / value projection and the key
-        norm on it were the largest cost of a step):
-        - values after the weights: A_h (C W_vh^T + b_vh) = (A_h C) W_vh^T + b_vh (rows of A_h sum
-          to 1), so H * T rows are projected instead of L;
-        - the key norm as a scale on the logits: q.(k r_k g) = r_k (q g).k with r_k = 1/rms(k), so
-          no normalised copy of the L keys is made;
-        - with ``FactoredTokens`` (point tokens c = W f + b from features f of C < D channels), the
-          encoder's projection folded into the key and value maps: W_k c + b_k = (W_k W) f + (W_k b + b_k)
-          and A (C W_v^T) = (A F)(W_v W)^T + (A 1)(W_v b)^T, so the point tokens are never projected to D
-          and their keys cost C instead of D multiply-adds per output."""
-        B, T, D = x.shape
-        H, hd = self.h, self.hd
-        wk, bk, wv, bv = self.kv.weight[:D], self.kv.bias[:D], self.kv.weight[D:], self.kv.bias[D:]
-        q = self.q_norm(self.q(x).view(B, T, H, hd).transpose(1, 2)) * (self.k_norm.weight * hd ** -0.5)
-        factored = isinstance(ctx, FactoredTokens)
-        dense = ctx.dense if factored else ctx
-        ks = [] if dense is None else [F.linear(dense, wk, bk)]  # (B, Ld, D): heads side by side
-        if factored:
-            ks.append(F.linear(ctx.feat, wk @ ctx.weight, wk @ ctx.bias + bk))  # (B, Lp, D)
-        # every head's logits from one matmul against the keys as they lie: q block-diagonal over heads;
-        # the key norm's 1 / rms per key and head as a scale on them (each group of keys on its own: no
-        # concatenated copy of the keys)
-        qb = (q.unsqueeze(3) * self._head_eye(H, q)).reshape(B, H * T, D)  # (B, H*T, H*hd)
-        logits = []
-        for k in ks:
-            Lk = k.shape[1]
-            r = torch.rsqrt(k.view(B, Lk, H, hd).square().mean(dim=-1) + self.k_norm.eps)  # (B, Lk, H)
-            logits.append(torch.bmm(qb, k.transpose(1, 2)).view(B, H, T, Lk) * r.transpose(1, 2).unsqueeze(2))
-        a = (torch.cat(logits, dim=-1) if len(logits) > 1 else logits[0]).softmax(dim=-1)
-        L = a.shape[-1]
-        y = bv.view(H, hd)
-        Ld = 0 if dense is None else dense.shape[1]
-        if dense is not None:  # attention-weighted observation tokens, then their values
-            ac = torch.bmm(a[..., :Ld].reshape(B, H * T, Ld), dense).view(B, H, T, D)
-            y = y + torch.einsum("bhtd,hed->bthe", ac, wv.view(H, hd, D))
-        if factored:
-            ap = a[..., Ld:]
-            C = ctx.feat.shape[-1]
-            af = torch.bmm(ap.reshape(B, H * T, L - Ld), ctx.feat).view(B, H, T, C)
-            y = y + torch.einsum("bhtc,hec->bthe", af, (wv @ ctx.weight).view(H, hd, C))
-            y = y + ap.sum(-1).transpose(1, 2).unsqueeze(-1) * (wv @ ctx.bias).view(H, hd)
-        return self.out(y.reshape(B, T, D))
-
-    @staticmethod
-    def _head_eye(H: int, like: torch.Tensor) -> torch.Tensor:
-        return torch.eye(H, dtype=like.dtype, device=like.device).view(1, H, 1, H, 1)
+    def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """softmax(q k^T / sqrt(hd)) v over (B, H, T, hd) heads, by the fused kernel."""
+        return F.scaled_dot_product_attention(q, k, v)
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:

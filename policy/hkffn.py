@@ -108,7 +108,7 @@ class FourierFilter(nn.Module):
         self.register_buffer("mask", energy_mask(torch.ones(n), alpha, T, min_variant))
         self.register_buffer("frozen", torch.zeros((), dtype=torch.bool))
         self._frozen = False  # the buffer's value as a Python bool: no tensor read per call (torch.compile)
-        self.cache_projector = False  # training (set_training_shortcuts): P built once the mask is frozen
+        self.cache_projector = False  # Shortcuts.cache_projector: P built once the mask is frozen
         self._P: torch.Tensor | None = None
 
     def freeze(self) -> None:
@@ -221,7 +221,7 @@ class VariantBranch(nn.Module):
         self.D_var = Lift(d, D, D)
         self.tau_w, self.lam, self.solver, self.step = tau_w, lam, solver, step
         self.rank, self.max_radius = rank, max_radius
-        self.unrolled_solve = False  # training (set_training_shortcuts): dmd.spd_solve written out
+        self.unrolled_solve = False  # Shortcuts.unrolled_solve: dmd.spd_solve written out
 
     def dmd(self, Z: torch.Tensor, unrolled: bool = False) -> torch.Tensor:
         """Z through the local operators (dmd.localized_dmd) with this branch's settings."""

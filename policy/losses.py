@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from torch.profiler import record_function
 
 from .config import TrainConfig
-from .dit import repeat_tokens
+from .fast import repeat_tokens
 from .model import KoopmanFlowNet
 
 

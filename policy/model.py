@@ -13,10 +13,12 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
+from . import fast
 from .config import ModelConfig
-from .dit import DiTBlock, FinalNorm, GaussianFourier, sinusoidal_embedding
-from .encoders import ObsEncoder
-from .hkffn import HybridKoopmanFFN, describe_mask
+from .dit import Attention, DiTBlock, FinalNorm, GaussianFourier, sinusoidal_embedding
+from .encoders import ObsEncoder, PointCloudEncoder
+from .hkffn import FourierFilter, HybridKoopmanFFN, VariantBranch, describe_mask
+from .shortcuts import Shortcuts
 
 
 @dataclass
@@ -28,7 +30,11 @@ class VelocityOut:
 
 
 class KoopmanFlowNet(nn.Module):
-    def __init__(self, cfg: ModelConfig, obs_spec: dict[str, dict], action_dim: int):
+    """``shortcuts``: the exact rearrangements it computes with (policy/shortcuts.py; default: the
+    serving path); ``set_shortcuts`` changes them where a copy is set up for another use."""
+
+    def __init__(self, cfg: ModelConfig, obs_spec: dict[str, dict], action_dim: int,
+                 shortcuts: Shortcuts = Shortcuts()):
         super().__init__()
         cfg.validate()
         self.cfg, self.action_dim = cfg, action_dim
@@ -62,6 +68,7 @@ class KoopmanFlowNet(nn.Module):
             self.readout = nn.Linear(D, action_dim)
             nn.init.zeros_(self.readout.weight)
             nn.init.zeros_(self.readout.bias)
+        self.set_shortcuts(shortcuts)
 
     @property
     def has_hkffn(self) -> bool:
@@ -113,33 +120,35 @@ class KoopmanFlowNet(nn.Module):
             f.freeze()
         return filters
 
-    def set_training_shortcuts(self, on: bool) -> "KoopmanFlowNet":
-        """Turn the exact training rearrangements on (default) or off: the point-cloud encoder's
-        selected-point backward, the value-last cross-attention, the self-attention and the DMD's small
-        solves written out, the frozen frequency mask's projector built once. Either way the values and
-        gradients are the same up to float rounding (tests/policy/test_train_speed.py); off is the
-        plain computation, kept for checking and for bench/train_speed.py's baseline."""
+    def set_shortcuts(self, sc: Shortcuts) -> "KoopmanFlowNet":
+        """Compute with the rearrangements ``sc`` turns on (policy/shortcuts.py, the variants in
+        policy/fast.py) and the plain computation elsewhere. Called once where the model is set up:
+        at construction, by kf-train for its student and its EMA teacher, by the runtime for serving.
+        The choice is made here, from the observation spec, never in a forward pass; parameters and
+        state_dict keys stay as they are."""
+        enc, T = self.obs_encoder, self.cfg.horizon
+        folded = sc.folded_point_tokens and enc.pc is not None
+        fast.use(enc, fast.FoldedObsEncoder if folded else ObsEncoder)
+        if enc.pc is not None:
+            C, K = enc.pc.token_proj.in_features, min(enc.pc.num_tokens, enc.n_points)
+            if sc.selected_point_backward:  # N <= C + K would recompute every point: the plain pass then
+                pc_cls = fast.SelectedPointCloudEncoder if enc.n_points > C + K else PointCloudEncoder
+            else:
+                pc_cls = fast.ChunkedPointCloudEncoder if sc.chunked_point_pass else PointCloudEncoder
+            fast.use(enc.pc, pc_cls).chunk_points = fast.CHUNK_POINTS if sc.chunked_point_pass else None
+        if folded:
+            cross_cls = fast.FoldedCrossAttention
+        else:
+            cross_cls = fast.ValueLastCrossAttention if sc.value_last_cross and enc.num_tokens > T else Attention
+        for blk in self.blocks:
+            fast.use(blk.self_attn, fast.ExplicitSelfAttention if sc.explicit_self else Attention)
+            fast.use(blk.cross_attn, cross_cls)
         for mod in self.modules():
-            if hasattr(mod, "selected_backward"):
-                mod.selected_backward = on
-            if hasattr(mod, "factored"):  # point tokens folded into the cross-attention (dit.FactoredTokens)
-                mod.factored = on
-            if hasattr(mod, "value_last"):
-                mod.value_last = on
-            if hasattr(mod, "unrolled_solve"):  # the DMD's small Cholesky solves written out (dmd.spd_solve)
-                mod.unrolled_solve = on
-            if hasattr(mod, "cache_projector"):  # the frozen frequency mask's projector built once
-                mod.cache_projector = on
-        return self
-
-    def set_teacher_shortcuts(self, on: bool) -> "KoopmanFlowNet":
-        """The same rearrangements for the EMA teacher, which runs in eval mode under no_grad: the
-        value-last cross-attention and the folded point tokens there too. Training only: a model loaded
-        for inference keeps the plain path (off by default), so served actions do not change."""
-        self.set_training_shortcuts(on)
-        for mod in self.modules():
-            if hasattr(mod, "value_last_eval"):
-                mod.value_last_eval = on
+            if isinstance(mod, VariantBranch):  # the DMD's small Cholesky solves written out (dmd.spd_solve)
+                mod.unrolled_solve = sc.unrolled_solve
+            elif isinstance(mod, FourierFilter):  # the frozen frequency mask's projector built once
+                mod.cache_projector = sc.cache_projector
+        self.shortcuts = sc
         return self
 
     def fold_for_inference(self) -> "KoopmanFlowNet":

@@ -20,13 +20,15 @@ from .config import get_preset
 from .model import KoopmanFlowNet
 from .normalizer import Normalizer
 from .sampling import sample
+from .shortcuts import Shortcuts
 
 __all__ = ["PolicyRuntime", "make_random_checkpoint", "random_checkpoint_for_env", "CheckpointError"]
 
 
 class PolicyRuntime:
     def __init__(self, model: KoopmanFlowNet, config: dict[str, Any], device: str = "cpu"):
-        self.model, self.config, self.device = model.fold_for_inference(), config, device
+        # the serving path, whatever the model was set up for before
+        self.model, self.config, self.device = model.set_shortcuts(Shortcuts.serving()).fold_for_inference(), config, device
         self.normalizer = Normalizer.from_dict(config["normalizer"])
         self.name: str = config["name"]
         self.obs_spec: dict[str, dict] = config["obs_spec"]

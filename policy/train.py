@@ -41,6 +41,7 @@ from .model import KoopmanFlowNet
 from .normalizer import Normalizer
 from .plots import plot_losses
 from .sampling import sample
+from .shortcuts import Shortcuts
 
 
 class _Compiled:
@@ -398,10 +399,10 @@ def train(data: str | Path | list, config: str | None, out: str | Path, *, steps
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     d = _load_data(data, obs_keys, p, val_data)
-    model = KoopmanFlowNet(mc, d.obs_spec, d.buf.action_dim).to(device).train()
+    # the student and the EMA teacher (also the validation sampler) each on its own exact rearrangements
+    model = KoopmanFlowNet(mc, d.obs_spec, d.buf.action_dim, shortcuts=Shortcuts.training(tc.shortcuts)).to(device).train()
     ema = EMA(model, tc.ema_max_decay, tc.ema_power, fused=tc.shortcuts)
-    model.set_training_shortcuts(tc.shortcuts)
-    ema.model.set_teacher_shortcuts(tc.shortcuts)
+    ema.model.set_shortcuts(Shortcuts.teacher(tc.shortcuts))
     opt = make_optimizer(model, tc)
     run_cfg = {"experiment": experiment, "config": config, "overrides": list(overrides or []), "model": to_dict(mc),
                "train": to_dict(tc), "default_nfe": p.default_nfe, "data": _data_str(data),

@@ -6,12 +6,15 @@ import copy
 
 import torch
 
+from koopmanflow.policy import fast
 from koopmanflow.policy.config import get_preset
-from koopmanflow.policy.dit import Attention, FactoredTokens
+from koopmanflow.policy.dit import Attention
 from koopmanflow.policy.ema import EMA
 from koopmanflow.policy.encoders import PointCloudEncoder
+from koopmanflow.policy.fast import FactoredTokens
 from koopmanflow.policy.losses import fused_loss
 from koopmanflow.policy.model import KoopmanFlowNet
+from koopmanflow.policy.shortcuts import Shortcuts
 
 SPEC = {"agent_pos": {"shape": [7]}, "point_cloud": {"shape": [64, 3]}}
 
@@ -35,7 +38,7 @@ def test_selected_point_backward_matches_the_full_backward():
     out = {}
     for on in (False, True):
         enc.zero_grad()
-        enc.selected_backward = on
+        fast.use(enc, fast.SelectedPointCloudEncoder if on else PointCloudEncoder)
         g, t = enc(pc)
         ((g * w1).sum() + (t * w2).sum()).backward()
         out[on] = (g.detach(), t.detach(), _grads(enc))
@@ -45,20 +48,18 @@ def test_selected_point_backward_matches_the_full_backward():
     assert enc.mlp[0].weight.grad.abs().sum() > 0  # the gradient reaches the first layer
 
 
-def test_the_chunked_autograd_free_pass_is_one_pass(monkeypatch):
+def test_the_chunked_autograd_free_pass_is_one_pass():
     torch.manual_seed(2)
     enc = PointCloudEncoder((16, 24), 32, 8)
     pc = torch.rand(7, 2, 64, 3) * 2 - 1
     with torch.no_grad():
-        enc.selected_backward = False
         ref = enc(pc)
-        enc.selected_backward = True
-        monkeypatch.setattr(PointCloudEncoder, "CHUNK_POINTS", 2 * 64 * 3)  # chunks of 3, 3 and 1 samples
+        fast.use(enc, fast.ChunkedPointCloudEncoder).chunk_points = 2 * 64 * 3  # chunks of 3, 3 and 1 samples
         got = enc(pc)
     for a, b in zip(got, ref):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
     f = enc.mlp(pc)
-    assert torch.equal(enc._chunked(pc, lambda x: (x.argmax(dim=2),))[0], f.argmax(dim=2))
+    assert torch.equal(fast.chunked(enc.mlp, pc, lambda x: (x.argmax(dim=2),), 2 * 64 * 3)[0], f.argmax(dim=2))
 
 
 def test_value_last_cross_attention_matches_sdpa():
@@ -67,13 +68,13 @@ def test_value_last_cross_attention_matches_sdpa():
     x, ctx = torch.randn(3, 4, 32, requires_grad=True), torch.randn(3, 20, 32, requires_grad=True)
     w = torch.randn(3, 4, 32)
     out = {}
-    for train in (False, True):  # eval: scaled_dot_product_attention; train: the rearranged form
-        att.train(train)
+    for value_last in (False, True):  # scaled_dot_product_attention against the rearranged form
+        fast.use(att, fast.ValueLastCrossAttention if value_last else Attention)
         att.zero_grad()
         x.grad = ctx.grad = None
         y = att(x, ctx)
         (y * w).sum().backward()
-        out[train] = (y.detach(), x.grad.clone(), ctx.grad.clone(), _grads(att))
+        out[value_last] = (y.detach(), x.grad.clone(), ctx.grad.clone(), _grads(att))
     for a, b in zip(out[True][:3], out[False][:3]):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
     _close(out[True][3], out[False][3])
@@ -85,7 +86,7 @@ def test_explicit_self_attention_matches_sdpa(monkeypatch):
     x, w = torch.randn(5, 4, 32, requires_grad=True), torch.randn(5, 4, 32)
     out = {}
     for explicit in (False, True):  # the fused kernel against softmax(q k^T / sqrt(hd)) v written out
-        att.train().explicit_self = explicit
+        fast.use(att, fast.ExplicitSelfAttention if explicit else Attention).train()
         att.zero_grad()
         x.grad = None
         y = att(x)
@@ -98,9 +99,9 @@ def test_explicit_self_attention_matches_sdpa(monkeypatch):
     sdpa = torch.nn.functional.scaled_dot_product_attention
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", lambda *a, **k: calls.append(1) or sdpa(*a, **k))
     with torch.no_grad():
-        att(x)  # training: written out
+        att(x)  # written out
         assert calls == []
-        att.eval()(x)  # inference keeps the fused kernel
+        fast.use(att, Attention)(x)  # the plain module: the fused kernel
         assert calls == [1]
 
 
@@ -146,7 +147,8 @@ def test_the_frozen_projector_is_built_once_and_dropped_with_the_mask():
 
 def test_point_tokens_folded_into_the_cross_attention_match_the_projected_tokens():
     torch.manual_seed(4)
-    att = Attention(32, 4, cross=True).train()
+    att = fast.FoldedCrossAttention(32, 4, cross=True)
+    plain = fast.use(copy.deepcopy(att), Attention)  # the same weights, projected tokens
     proj = torch.nn.Linear(12, 32)
     x = torch.randn(3, 4, 32, requires_grad=True)
     dense, feat = torch.randn(3, 2, 32, requires_grad=True), torch.randn(3, 16, 12, requires_grad=True)
@@ -155,31 +157,34 @@ def test_point_tokens_folded_into_the_cross_attention_match_the_projected_tokens
     for folded in (False, True):
         for t in (x, dense, feat):
             t.grad = None
-        att.zero_grad()
+        m = att if folded else plain
+        m.zero_grad()
         proj.zero_grad()
-        ctx = FactoredTokens(dense, feat, proj.weight, proj.bias)
-        y = att(x, ctx if folded else torch.cat([dense, proj(feat)], dim=1))
+        y = m(x, FactoredTokens(dense, feat, proj.weight, proj.bias) if folded else torch.cat([dense, proj(feat)], dim=1))
         (y * w).sum().backward()
-        out[folded] = (y.detach(), x.grad.clone(), dense.grad.clone(), feat.grad.clone(), _grads(att) + _grads(proj))
+        out[folded] = (y.detach(), x.grad.clone(), dense.grad.clone(), feat.grad.clone(), _grads(m) + _grads(proj))
     for a, b in zip(out[True][:4], out[False][:4]):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
     _close(out[True][4], out[False][4])
     assert proj.weight.grad.abs().sum() > 0  # the folded projection still learns
-    # without dense tokens, and in eval mode (the plain path materialises the tokens)
+    # without dense tokens; against the plain attention over the materialised tokens, in either mode
     ctx = FactoredTokens(None, feat, proj.weight, proj.bias)
-    torch.testing.assert_close(att(x, ctx), att(x, proj(feat)), rtol=1e-5, atol=1e-5)
-    att.eval()
-    torch.testing.assert_close(att(x, ctx), att.train()(x, proj(feat)), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(att(x, ctx), plain(x, proj(feat)), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(att.eval()(x, ctx), plain.train()(x, ctx.materialize()), rtol=1e-5, atol=1e-5)
 
 
 def test_inference_keeps_the_plain_path_and_the_encoder_its_tokens():
     p = get_preset("tiny")
-    model = KoopmanFlowNet(p.model, SPEC, 5).eval()
-    assert not any(getattr(m, "value_last_eval", False) or getattr(m, "factored", False)
-                   or getattr(m, "unrolled_solve", False) for m in model.modules())
+    model = KoopmanFlowNet(p.model, SPEC, 5).eval()  # the default: the serving path
+    assert model.shortcuts == Shortcuts.serving()
+    kinds = {type(m) for m in model.modules()}
+    assert fast.ChunkedPointCloudEncoder in kinds  # the one rearrangement serving ran before
+    assert not kinds & {fast.ExplicitSelfAttention, fast.ValueLastCrossAttention, fast.FoldedCrossAttention,
+                        fast.FoldedObsEncoder, fast.SelectedPointCloudEncoder}
+    assert not any(getattr(m, "unrolled_solve", False) or getattr(m, "cache_projector", False) for m in model.modules())
     obs = {"agent_pos": torch.randn(2, 2, 7), "point_cloud": torch.rand(2, 2, 64, 3)}
     assert isinstance(model.encode_obs(obs)[1], torch.Tensor)
-    model.set_teacher_shortcuts(True)
+    model.set_shortcuts(Shortcuts.teacher())
     assert isinstance(model.encode_obs(obs)[1], FactoredTokens)
 
 
@@ -202,8 +207,8 @@ def test_fused_loss_with_and_without_shortcuts_agree():
     p, model, teacher, obs, x1 = _tiny_case(frozen=False)
     res = {}
     for on in (False, True):
-        m = copy.deepcopy(model).set_training_shortcuts(on)
-        te = copy.deepcopy(teacher).set_teacher_shortcuts(on)  # as kf-train sets them
+        m = copy.deepcopy(model).set_shortcuts(Shortcuts.training(on))
+        te = copy.deepcopy(teacher).set_shortcuts(Shortcuts.teacher(on))  # as kf-train sets them
         tc = copy.deepcopy(p.train)
         tc.shortcuts = on
         total, parts = fused_loss(m, te, obs, x1, tc, torch.Generator().manual_seed(3))
@@ -218,8 +223,8 @@ def test_the_compiled_training_step_gives_the_eager_loss_and_gradients():
     from koopmanflow.policy.train import LossModule
 
     p, model, teacher, obs, x1 = _tiny_case()
-    model.set_training_shortcuts(True)  # as kf-train runs it: the folded point tokens through both graphs
-    teacher.set_teacher_shortcuts(True)
+    model.set_shortcuts(Shortcuts.training())  # as kf-train runs it: the folded point tokens through both graphs
+    teacher.set_shortcuts(Shortcuts.teacher())
     res = {}
     for compiled in (False, True):
         m = copy.deepcopy(model)
