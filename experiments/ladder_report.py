@@ -221,6 +221,62 @@ def markdown_claim(bc: dict) -> str:
     return "\n".join(lines)
 
 
+H16_VARIANTS = (("koopmanflow", "KoopmanFlow, onestep"), ("forecast", "KoopmanFlow, forecast"),
+                ("rank2", "KoopmanFlow, rank 2"), ("cfm", "cfm"))
+H16_COLUMNS = (("dexart-bucket seen", "dexart-bucket", "-seen"), ("dexart-bucket unseen", "dexart-bucket", "-unseen"),
+               ("metaworld-hammer", "metaworld-hammer", ""), ("metaworld-dial-turn", "metaworld-dial-turn", ""))
+
+
+def h16(results: Path) -> dict | None:
+    """The T = 16 table (``cells.sh`` GROUP=h16): per variant and column, the cells of every training
+    seed from ``results/h16/h16-<task>-<variant>-seed<S>[-seen|-unseen].json``, and their mean."""
+    d = results / "h16"
+    if not d.is_dir():
+        return None
+    out = {}
+    for key, label in H16_VARIANTS:
+        row = {}
+        for col, task, suffix in H16_COLUMNS:
+            cells = {}
+            for f in sorted(d.glob(f"h16-{task}-{key}-seed*{suffix}.json")):
+                seed = f.stem.removeprefix(f"h16-{task}-{key}-seed").removesuffix(suffix)
+                if seed.isdigit():
+                    cells[int(seed)] = _cell(f)
+            row[col] = None if not cells else {"seeds": cells, "mean_pct": round(
+                sum(c["success_pct"] for c in cells.values()) / len(cells), 1)}
+        out[label] = row
+    return out if any(c for row in out.values() for c in row.values()) else None
+
+
+def markdown_h16(tab: dict) -> str:
+    cols = [c for c, _, _ in H16_COLUMNS]
+    lines = ["| method | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
+    for label, row in tab.items():
+        cells = []
+        for c in cols:
+            x = row[c]
+            if x is None:
+                cells.append("not run")
+                continue
+            figs = " / ".join(f"{v['success_pct']:g}" for _, v in sorted(x["seeds"].items()))
+            first = x["seeds"][min(x["seeds"])]
+            mse = "" if first["val_mse_nfe1"] is None else f", MSE {first['val_mse_nfe1']:.2g}"
+            cells.append(figs + (f" ({x['mean_pct']:g})" if len(x["seeds"]) > 1 else "")
+                         + f" [{first['mask'] or 'no HKFFN'}{mse}]")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    corr = [(label, c, s, v) for label, row in tab.items() for c in cols if row[c]
+            for s, v in sorted(row[c]["seeds"].items()) if v.get("corr_naive_highpass") is not None
+            and c.startswith("dexart")]
+    if corr:
+        lines += ["", "v_var's event correlation against the naive high-pass's at T = 16 (the paper: 0.228 against "
+                      "0.038; the goal: >= 0.2 and >= 2x the high-pass):", "",
+                  "| method | cell | v_var | naive high-pass |", "| --- | --- | --- | --- |"]
+        for label, c, seed, v in corr:
+            v_var = "-" if v["corr_v_var"] is None else f"{v['corr_v_var']:.3f}"
+            lines.append(f"| {label} | {c}, seed {seed} | {v_var} | {v['corr_naive_highpass']:.3f} |")
+    return "\n".join(lines)
+
+
 def _rows_run(lad: dict) -> dict:
     """The ladder's rows with at least one cell run (a method not trained at all gets no row)."""
     return {k: row for k, row in lad.items() if any(c is not None for c in row.values())}
@@ -333,8 +389,14 @@ def main(argv: list[str] | None = None) -> int:
         print("The pre-registered dexart-bucket test (success %; pooled over the cells):")
         print()
         print(markdown_claim(bc))
+    t16 = h16(results)
+    if t16:
+        print()
+        print("T = 16, 8 executed (success %, seed 0 first; [frozen mask of the first seed, held-out MSE]):")
+        print()
+        print(markdown_h16(t16))
     if a.json:
-        Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "bucket_claim": bc,
+        Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "bucket_claim": bc, "h16": t16,
                                             "paper": PAPER}, indent=1) + "\n")
     if a.png:
         plot(lad, Path(a.png))

@@ -191,3 +191,23 @@ def test_the_bucket_claim_pools_the_cells_and_applies_the_preregistered_rule(tmp
     assert report(res)[1]["bucket_claim"]["verdict"]["verdict"] == "contradicts the paper"
     _masked(d / "koopmanflow-seed2-unseen.json", 20)  # 170 / 300: +6.7 is inconclusive
     assert report(res)[1]["bucket_claim"]["verdict"]["verdict"] == "inconclusive"
+
+
+def test_the_t16_table_gathers_variants_tasks_and_seeds(tmp_path):
+    res = tmp_path / "results"
+    d = res / "h16"
+    _masked(d / "h16-metaworld-hammer-koopmanflow-seed0.json", 40, mask=(True, True, False, False, False))
+    _masked(d / "h16-metaworld-hammer-koopmanflow-seed1.json", 30, mask=(True, True, False, False, False))
+    _result(d / "h16-metaworld-hammer-cfm-seed0.json", 20)
+    _masked(d / "h16-dexart-bucket-forecast-seed0-seen.json", 25)
+    cell = json.loads((d / "h16-dexart-bucket-forecast-seed0-seen.json").read_text())
+    cell["analysis"] = {"corr_v_var": 0.25, "corr_naive_highpass": 0.05}
+    (d / "h16-dexart-bucket-forecast-seed0-seen.json").write_text(json.dumps(cell))
+    out, summary = report(res)
+    t = summary["h16"]
+    assert t["KoopmanFlow, onestep"]["metaworld-hammer"]["mean_pct"] == 70.0  # (80 + 60) / 2
+    assert t["cfm"]["metaworld-hammer"]["seeds"]["0"]["successes"] == 20 and t["cfm"]["metaworld-dial-turn"] is None
+    md = section(out, "T = 16, 8 executed (success %, seed 0 first; [frozen mask of the first seed, held-out MSE]):")
+    assert "| KoopmanFlow, onestep | not run | not run | 80 / 60 (70) [kept 0,1 / var 2,3,4, MSE 0.001] | not run |" in md
+    assert "| cfm | not run | not run | 40 [no HKFFN, MSE 0.001] | not run |" in md
+    assert "| KoopmanFlow, forecast | dexart-bucket seen, seed 0 | 0.250 | 0.050 |" in out
