@@ -401,6 +401,13 @@ def _experiments() -> dict[str, Experiment]:
             steps = 4000 if task.startswith("dexart") else 1500
             out.append(Experiment(f"h16-{task}-{v}", cfg, ("model.n_action_steps=8", "train.num_threads=1", *sets, *extra),
                                   steps, data, "the T = 16 table (docs/benchmarks.md)"))
+            if v == "koopmanflow":  # the latency sweep's rtc cells at T = 16: prefixes up to half the executed 8
+                out.append(Experiment(f"h16-{task}-rtc", cfg, ("model.n_action_steps=8", "train.num_threads=1", *sets,
+                                                               "model.rtc_max_delay=4"), steps, data,
+                                      "T = 16 trained for real-time chunking (prefixes up to 4 of 8 executed): the latency sweep"))
+    out.append(Experiment("rtc-metaworld", "small", (*_T4, "train.num_threads=1", "model.rtc_max_delay=2"), 1500,
+                          _MW_DATA.format(task="metaworld-<task>", short="<task>"),
+                          "a MetaWorld task trained for real-time chunking (prefixes up to 2 of 4 steps): the latency sweep"))
     out.append(Experiment("bucket-rtc", "small", (*_DEXART, "train.num_threads=1", "model.rtc_max_delay=2"), 4000,
                           _DEXART_DATA.format(task="dexart-bucket"),
                           "dexart-bucket trained for real-time chunking (prefixes up to 2 of 4 steps): the latency sweep's rtc cells"))
