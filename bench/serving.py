@@ -269,7 +269,7 @@ class OpenpiWsClient:
     def __init__(self, port: int):
         from websockets.sync.client import connect
 
-        from koopmanflow.server.openpi_ws import packb, unpackb
+        from koopmanflow.server.openpi_codec import packb, unpackb
         self._packb, self._unpackb = packb, unpackb
         # entered as a context manager (websockets >= 17 warns otherwise); closed by close()
         self._ws = connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None, open_timeout=10).__enter__()

@@ -127,6 +127,29 @@ def packb(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_default, use_bin_type=True)
 
 
+_EMPTY_EXT = msgpack.ExtType(EXT_NDARRAY, b"")  # packs as 3 bytes (ext8, length 0)
+
+
+def _ext_bytes(n: int) -> int:
+    """Bytes msgpack writes for an extension of an n-byte payload (fixext, ext8, ext16, ext32)."""
+    return n + (2 if n in (1, 2, 4, 8, 16) else 3 if n < 256 else 4 if n < 65536 else 6)
+
+
+def encoded_size(obj: Any) -> int:
+    """``len(packb(obj))``, computed without copying any array's data: the size a message would have on
+    the wire, for a message that never was bytes (a request from another front end)."""
+    extra = 0
+
+    def default(o: Any) -> Any:
+        nonlocal extra
+        if isinstance(o, np.ndarray):
+            extra += _ext_bytes(2 + 4 * o.ndim + o.nbytes) - 3
+            return _EMPTY_EXT
+        return _default(o)
+
+    return len(msgpack.packb(obj, default=default, use_bin_type=True)) + extra
+
+
 def unpackb(buf: bytes | bytearray | memoryview, limits: Limits = DEFAULT_LIMITS) -> Any:
     """Decode bytes from :func:`packb`; raises :class:`ProtocolError` (bad_request / too_large) on bad input."""
     if len(buf) > limits.max_message_bytes:

@@ -1,10 +1,15 @@
 """`PolicyServer`: serves one `Policy` over Zenoh, batching queued requests into one `infer` call.
 
-Threads: Zenoh's callback thread only stamps each act query and puts it on a queue (or refuses it
-at once with `overloaded` when the queue is full); one worker thread takes whatever is queued, up
-to ``max_batch``, decodes and validates each request, runs the valid ones through ``infer`` at once
-(grouped by NFE) and replies. The worker never waits for a batch to fill, so an idle server adds no
-delay to a lone client. meta and stats are answered from the callback (no model work).
+The batching core takes typed requests: ``submit(ActRequest, done)`` validates the request once
+(keys, dtype, shape, finiteness, prefix) and queues it, or refuses it at once; ``done`` gets the typed
+answer, an ActReply or an ErrorReply. Bytes and ``zenoh.Query`` stay in the Zenoh front end
+(``_on_act``): it refuses an oversized payload, decodes the bytes, submits, and encodes the answer into
+the query's reply. The openpi endpoint (server/openpi_ws.py) is a second front end on the same submit.
+
+Threads: a front end's own thread (Zenoh's callback, the openpi endpoint's loop) decodes, validates
+and queues; one worker thread takes whatever is queued, up to ``max_batch``, runs it through ``infer``
+at once (grouped by NFE) and answers. The worker never waits for a batch to fill, so an idle server
+adds no delay to a lone client. meta and stats are answered from the callback (no model work).
 """
 
 from __future__ import annotations
@@ -27,19 +32,55 @@ import zenoh
 import koopmanflow
 from koopmanflow.protocol import (BAD_REQUEST, BAD_SHAPE, INTERNAL, NON_FINITE_OUTPUT, OVERLOADED, RELOAD_FAILED, STALE_OBS,
                                   TOO_LARGE,
-                                  UNAUTHORIZED, ActReply, ErrorReply, Limits, Meta, Policy, PolicyKeys, PolicyMetadata,
+                                  UNAUTHORIZED, ActReply, ActRequest, ErrorReply, Limits, Meta, Policy, PolicyKeys,
+                                  PolicyMetadata,
                                   ProtocolError, ReloadReply, ReloadRequest, decode_request, encode, encode_stats,
                                   new_replica_id, unpackb)
+from koopmanflow.protocol.codec import encoded_size
 from koopmanflow.protocol.messages import BASE_VERSION
 from koopmanflow.cliargs import arg
 from koopmanflow.protocol.policy import request_limit
 
 from .stats import ServerStats
-from koopmanflow.protocol.validate import validate_obs
+from koopmanflow.protocol.validate import ObsWording, validate_obs
 
 log = logging.getLogger("koopmanflow.server")
 DEFAULT_MAX_BATCH = 16  # requests per forward pass (kf-serve --max-batch)
 _STOP = object()
+Done = Callable[[ActReply | ErrorReply], None]
+"""What ``PolicyServer.submit`` answers: called once with the ActReply or the ErrorReply."""
+
+
+def _too_large(n: int, limit: int) -> str:
+    return (f"the request is {n} bytes, this server takes at most {limit} (meta's max_message_bytes); send the "
+            "observation the policy's obs_spec describes")
+
+
+def _unreadable(e: Exception) -> str:
+    return (f"the request could not be read ({type(e).__name__}: {e}); see docs/protocol.md for the act "
+            "request's fields")
+
+
+class _ZenohDone:
+    """The ``done`` of one act query: encodes the typed answer into its reply, then drops the query.
+    A failed reply raises (the server then does not count it as replied)."""
+
+    __slots__ = ("_q", "_key")
+
+    def __init__(self, q: zenoh.Query, key: str):
+        self._q, self._key = q, key
+
+    def __call__(self, rep: ActReply | ErrorReply) -> None:
+        try:
+            if isinstance(rep, ActReply):
+                self._q.reply(self._key, encode(rep))
+            else:
+                self._q.reply_err(encode(rep))
+        finally:
+            try:
+                self._q.drop()
+            except Exception:
+                pass
 
 
 def _checkpoint_of(meta: PolicyMetadata) -> str:
@@ -223,7 +264,7 @@ class PolicyServer:
             except queue.Empty:
                 break
             if item is not _STOP:
-                self._release_bytes(len(item[2]))
+                self._release_bytes(item[4])
                 self._refuse(item[0], OVERLOADED, "the replica is shutting down; retry on another replica")
         for ent in self._entities:
             try:
@@ -238,38 +279,79 @@ class PolicyServer:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    # ---------------------------------------------------------------- Zenoh callbacks (keep them short)
-    def _on_act(self, q: zenoh.Query) -> None:
-        payload = q.payload
-        self.submit(b"" if payload is None else payload.to_bytes(), q)
+    # ---------------------------------------------------------------- the batching core
+    def submit(self, request: ActRequest, done: Done, *, wording: ObsWording | None = None,
+               nbytes: int | None = None, arrived: float | None = None) -> None:
+        """Validate one typed act request and queue it for the worker, or refuse it at once (invalid,
+        shutting down, too large, queue full). ``done`` is called exactly once with the ActReply or the
+        ErrorReply: from here for a refusal, else from the worker thread (so it must not block; an
+        exception it raises counts the reply as failed). Never raises.
 
-    def submit(self, raw: bytes, responder) -> None:
-        """Queue one encoded act request for the worker, or refuse it at once (too large, queue full,
-        shutting down). ``responder`` is answered exactly once, from the worker or from here: a
-        zenoh.Query, or any object with the same ``reply(key, bytes)``, ``reply_err(bytes)`` and
-        ``drop()`` (another front end that feeds this server's batching worker)."""
+        ``wording``: how dtype and shape errors name the observations (default: ``obs['key']``).
+        ``nbytes``: the request's size as it arrived (None: the size its Zenoh encoding would have),
+        held against max_message_bytes and max_queue_bytes. ``arrived``: its ``time.perf_counter()`` at arrival
+        (None: now), from which queue_ms, total_ms and the observation's age count."""
+        t_arr = time.perf_counter() if arrived is None else arrived
         self.stats.arrived()
-        t_arr = time.perf_counter()
-        n, limit = len(raw), self.limits.max_message_bytes
-        q = responder
         if self._stopped.is_set():
-            self._refuse(q, OVERLOADED, "the replica is shutting down; retry on another replica")
-        elif n > limit:
-            self._refuse(q, TOO_LARGE, f"the request is {n} bytes, this server takes at most {limit} (meta's "
-                                       "max_message_bytes); send the observation the policy's obs_spec describes")
+            return self._refuse(done, OVERLOADED, "the replica is shutting down; retry on another replica")
+        meta = self.meta_policy  # a swap keeps the spec: what is valid now is valid for the batch
+        try:
+            obs = validate_obs(request, meta, wording)
+            prefix = request.prefix
+            if prefix is not None and (prefix.shape[1] != meta.action_dim or prefix.shape[0] >= meta.horizon):
+                raise ProtocolError(BAD_SHAPE, f"field 'prefix' has shape {prefix.shape}; expected (k, "
+                                               f"{meta.action_dim}) with k < horizon {meta.horizon}", request.id)
+            n = int(nbytes) if nbytes is not None else encoded_size(request.to_wire())
+        except ProtocolError as e:
+            return self._refuse(done, e.code, e.message, e.request_id)
+        except Exception as e:  # anything else a malformed request trips: its own error, never the batch's
+            log.debug("request failed validation:\n%s", traceback.format_exc())
+            return self._refuse(done, BAD_REQUEST, _unreadable(e))
+        limit = self.limits.max_message_bytes
+        if n > limit:
+            self._refuse(done, TOO_LARGE, _too_large(n, limit))
         elif self._queue.qsize() >= self.config.max_queue:
-            self._refuse(q, OVERLOADED, f"the queue is full ({self.config.max_queue} requests); retry later or "
-                                        "on another replica, or start more replicas")
+            self._refuse(done, OVERLOADED, f"the queue is full ({self.config.max_queue} requests); retry later or "
+                                           "on another replica, or start more replicas")
         else:
             with self._bytes_lock:
                 full = self._queued_bytes + n > self.config.max_queue_bytes
                 if not full:
                     self._queued_bytes += n
             if full:
-                self._refuse(q, OVERLOADED, f"the queue holds {self.config.max_queue_bytes} bytes of requests; "
-                                            "retry later or on another replica")
+                self._refuse(done, OVERLOADED, f"the queue holds {self.config.max_queue_bytes} bytes of requests; "
+                                               "retry later or on another replica")
             else:
-                self._queue.put((q, t_arr, raw))
+                self._queue.put((done, t_arr, request, obs, n))
+
+    def reject(self, error: ProtocolError, done: Done | None = None) -> None:
+        """A request a front end could not read, so never submitted: counted as arrived and refused, as
+        submit counts its refusals, and answered through ``done`` (when given) with the ErrorReply."""
+        self.stats.arrived()
+        if done is None:
+            self.stats.error(error.code)
+        else:
+            self._refuse(done, error.code, error.message, error.request_id)
+
+    # ---------------------------------------------------------------- Zenoh callbacks (keep them short)
+    def _on_act(self, q: zenoh.Query) -> None:
+        """The Zenoh front end: payload bytes -> ActRequest -> submit; the answer is encoded into the reply."""
+        payload = q.payload
+        raw = b"" if payload is None else payload.to_bytes()
+        t_arr = time.perf_counter()
+        done = _ZenohDone(q, self._act_key)
+        n, limit = len(raw), self.limits.max_message_bytes
+        if n > limit:  # before decoding anything
+            return self.reject(ProtocolError(TOO_LARGE, _too_large(n, limit)), done)
+        try:
+            req = decode_request(raw, self.limits)
+        except ProtocolError as e:
+            return self.reject(e, done)
+        except Exception as e:
+            log.debug("request failed to decode:\n%s", traceback.format_exc())
+            return self.reject(ProtocolError(BAD_REQUEST, _unreadable(e)), done)
+        self.submit(req, done, nbytes=n, arrived=t_arr)
 
     def _release_bytes(self, n: int) -> None:
         with self._bytes_lock:
@@ -277,13 +359,14 @@ class PolicyServer:
 
     def _on_admin(self, q: zenoh.Query) -> None:
         """A reload request: checked here, run on a thread of its own (loading takes seconds), answered there."""
+        done = _ZenohDone(q, self.keys.admin(self.replica))
         try:
             payload = q.payload
             req = ReloadRequest.from_wire(unpackb(b"" if payload is None else payload.to_bytes(), self.limits))
         except ProtocolError as e:
-            return self._refuse(q, e.code, e.message)
+            return self._refuse(done, e.code, e.message)
         if not hmac.compare_digest(req.token.encode(), str(self.config.admin_token).encode()):
-            return self._refuse(q, UNAUTHORIZED, "wrong admin token (kf-serve --admin-token)")
+            return self._refuse(done, UNAUTHORIZED, "wrong admin token (kf-serve --admin-token)")
 
         def run() -> None:
             try:
@@ -291,7 +374,7 @@ class PolicyServer:
                 q.reply(self.keys.admin(self.replica), encode(rep))
             except Exception as e:  # a bad path, a corrupt file, another spec: the old policy serves on
                 log.error("reload of %s failed: %s", req.ckpt or "the started checkpoint", e)
-                self._refuse(q, RELOAD_FAILED, f"{type(e).__name__}: {e}; still serving {self.checkpoint}")
+                self._refuse(done, RELOAD_FAILED, f"{type(e).__name__}: {e}; still serving {self.checkpoint}")
                 return
             finally:
                 try:
@@ -343,41 +426,26 @@ class PolicyServer:
                     stop = True
                     break
                 batch.append(item)
-            self._release_bytes(sum(len(it[2]) for it in batch))  # one lock per batch, not per request
+            self._release_bytes(sum(it[4] for it in batch))  # one lock per batch, not per request
             try:
                 self._process(batch)
             except Exception:  # never let the worker die: answer everything in the batch
                 log.error("worker failed on a batch:\n%s", traceback.format_exc())
-                for q, *_ in batch:
-                    self._refuse(q, INTERNAL, "the server failed on this batch; see the server log")
+                for done, *_ in batch:
+                    self._refuse(done, INTERNAL, "the server failed on this batch; see the server log")
             if stop:
                 return
 
     def _process(self, batch: list) -> None:
         t_start = time.perf_counter()
-        policy, limits, meta = self.policy, self.limits, self.meta_policy  # one policy per batch, even mid-swap
+        policy, meta = self.policy, self.meta_policy  # one policy per batch, even mid-swap
         ckpt = _checkpoint_of(meta)
         groups: dict[int, list] = defaultdict(list)
-        for q, t_arr, raw in batch:
-            try:
-                req = decode_request(raw, limits)
-                obs = validate_obs(req, meta)
-                if req.prefix is not None and (req.prefix.shape[1] != meta.action_dim
-                                               or req.prefix.shape[0] >= meta.horizon):
-                    raise ProtocolError(BAD_SHAPE, f"field 'prefix' has shape {req.prefix.shape}; expected (k, "
-                                                   f"{meta.action_dim}) with k < horizon {meta.horizon}", req.id)
-            except ProtocolError as e:
-                self._refuse(q, e.code, e.message, e.request_id)
-                continue
-            except Exception as e:  # anything else a malformed request trips: its own error, never the batch's
-                log.debug("request failed to decode:\n%s", traceback.format_exc())
-                self._refuse(q, BAD_REQUEST, f"the request could not be read ({type(e).__name__}: {e}); "
-                                             "see docs/protocol.md for the act request's fields")
-                continue
+        for done, t_arr, req, obs, _ in batch:  # validated by submit
             if self._too_old(req, t_arr):
-                self._refuse(q, STALE_OBS, self._stale_message(req, t_arr), req.id, req.v)
+                self._refuse(done, STALE_OBS, self._stale_message(req, t_arr), req.id, req.v)
                 continue
-            groups[req.nfe or meta.default_nfe].append((q, t_arr, req, obs))
+            groups[req.nfe or meta.default_nfe].append((done, t_arr, req, obs))
         for nfe, items in groups.items():
             self._infer_group(policy, meta, ckpt, nfe, items, t_start)
 
@@ -411,21 +479,21 @@ class PolicyServer:
                                    f"expected ({n}, {T}, {A}) and ({n}, {T})")
         except Exception as e:
             log.error("policy.infer failed (batch of %d, nfe %d):\n%s", n, nfe, traceback.format_exc())
-            for q, _, req, _ in items:
-                self._refuse(q, INTERNAL, f"inference failed: {type(e).__name__}: {e}", req.id, req.v)
+            for done, _, req, _ in items:
+                self._refuse(done, INTERNAL, f"inference failed: {type(e).__name__}: {e}", req.id, req.v)
             return
         infer_ms = (t1 - t0) * 1e3
         self.stats.batch(n, infer_ms)
         finite = np.isfinite(actions).all(axis=(1, 2)) & np.isfinite(e_inv).all(axis=1) & np.isfinite(e_var).all(axis=1)
         served = []
-        for i, (q, t_arr, req, _) in enumerate(items):
+        for i, (done, t_arr, req, _) in enumerate(items):
             if not finite[i]:  # e.g. finite but extreme observations far outside the training data
-                self._refuse(q, NON_FINITE_OUTPUT, "the policy's chunk for this observation holds NaN or inf (is the "
-                                                   "observation far outside what the policy was trained on?); no "
-                                                   "actions are sent", req.id, req.v)
+                self._refuse(done, NON_FINITE_OUTPUT, "the policy's chunk for this observation holds NaN or inf (is "
+                                                      "the observation far outside what the policy was trained "
+                                                      "on?); no actions are sent", req.id, req.v)
                 continue
             if self._too_old(req, t_arr):  # aged while it was computed: never sent as ok
-                self._refuse(q, STALE_OBS, self._stale_message(req, t_arr), req.id, req.v)
+                self._refuse(done, STALE_OBS, self._stale_message(req, t_arr), req.id, req.v)
                 continue
             queue_ms = (t_start - t_arr) * 1e3
             total_ms = (time.perf_counter() - t_arr) * 1e3
@@ -435,12 +503,10 @@ class PolicyServer:
                            obs_age_ms=None if req.obs_age_ms is None else req.obs_age_ms + total_ms,
                            prefix_used=bool(used[i]), v=req.v)
             try:
-                q.reply(self._act_key, encode(rep))
+                done(rep)
                 self.stats.replied(queue_ms, total_ms)
             except Exception as e:  # the querier may be gone; nothing to answer
                 log.debug("reply to %s failed: %s", req.id, e)
-            finally:
-                q.drop()
             served.append((i, req, queue_ms, total_ms))
         if self.telemetry is not None:  # after every reply of the batch went out: queue puts only
             for i, req, queue_ms, total_ms in served:
@@ -458,15 +524,9 @@ class PolicyServer:
                 f"taken, then {age - req.obs_age_ms:.1f} ms here); this replica serves observations up to "
                 f"{self.config.max_obs_age_ms:g} ms old (kf-serve --max-obs-age-ms): send a fresh one")
 
-    def _refuse(self, q: zenoh.Query, code: str, message: str, request_id=None, version: int | None = None) -> None:
+    def _refuse(self, done: Done, code: str, message: str, request_id=None, version: int | None = None) -> None:
         self.stats.error(code)
         try:
-            q.reply_err(encode(ErrorReply(code=code, message=message, id=request_id, replica=self.replica,
-                                          v=version or BASE_VERSION)))
+            done(ErrorReply(code=code, message=message, id=request_id, replica=self.replica, v=version or BASE_VERSION))
         except Exception as e:
             log.debug("error reply failed: %s", e)
-        finally:
-            try:
-                q.drop()
-            except Exception:
-                pass

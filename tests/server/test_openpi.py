@@ -1,4 +1,4 @@
-"""kf-serve's openpi websocket endpoint (server/openpi_ws.py).
+"""kf-serve's openpi websocket endpoint (server/openpi_ws.py, openpi_codec.py, openpi_keys.py).
 
 - unit level: the msgpack-numpy codec (openpi's format) round-trips and refuses object / unknown dtypes;
   the key-mapping rule; a wrong shape or dtype is a clear error;
@@ -26,7 +26,9 @@ from tests.client.dummy_server import DummyPolicy, dummy_obs
 from tests.client.loopback import free_port
 
 from koopmanflow.protocol import ALLOWED_DTYPES, BAD_REQUEST, BAD_SHAPE, ArraySpec, PolicyMetadata, ProtocolError
-from koopmanflow.server.openpi_ws import OpenpiEndpoint, map_observation, packb, spec_key_for, unpackb
+from koopmanflow.server.openpi_codec import packb, unpackb
+from koopmanflow.server.openpi_keys import map_observation, spec_key_for
+from koopmanflow.server.openpi_ws import OpenpiEndpoint
 
 OPENPI_CLIENT = "openpi-client==0.1.2"
 
