@@ -5,7 +5,8 @@
 
 Each pass runs the three stages as a user types them, each a subprocess timed from outside:
 - ``kf-collect --env TASK --episodes 10 --seed 1000`` (the ladder's demonstrations),
-- ``kf-train --config small --steps STEPS --set model.alpha=0.8`` (the ladder's recipe),
+- ``kf-train --experiment ladder-metaworld-koopmanflow --steps STEPS`` (the ladder's recipe) on
+  ``--train-threads`` threads,
 - ``kf-eval --episodes EPISODES --workers WORKERS`` on the run's last checkpoint.
 The first pass is cold: an empty compile cache (a new ``KF_COMPILE_CACHE`` root, and torch's own
 default cache pointed at an empty folder too). The second pass repeats the loop with the cache the
@@ -54,8 +55,8 @@ def one_pass(label: str, a, work: Path, cache: Path) -> dict:
     out = {"pass": label, "load_avg_before": os.getloadavg()[0]}
     out["collect_s"] = _stage("collect", [str(BIN / "kf-collect"), "--env", a.task, "--episodes", str(a.demos),
                                           "--out", str(data), "--seed", "1000", "--no-progress"], env)
-    train = [str(BIN / "kf-train"), "--data", str(data), "--config", a.config, "--steps", str(a.steps), "--set",
-             "model.alpha=0.8", "--set", f"train.num_threads={a.train_threads}", "--out", str(run), "--no-progress"]
+    train = [str(BIN / "kf-train"), "--data", str(data), "--experiment", a.experiment, "--steps", str(a.steps), "--set",
+             f"train.num_threads={a.train_threads}", "--out", str(run), "--no-progress"]
     out["train_s"] = _stage("train", train, env)
     losses = json.loads((run / "losses.json").read_text())
     out["compile"] = losses.get("compile")
@@ -74,7 +75,7 @@ def one_pass(label: str, a, work: Path, cache: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--task", default="metaworld-drawer-open")
-    ap.add_argument("--config", default="small")
+    ap.add_argument("--experiment", default="ladder-metaworld-koopmanflow", help="kf-train --experiment")
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--demos", type=int, default=10)
     ap.add_argument("--episodes", type=int, default=50)
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     res = {"command": " ".join(["python", "bench/time_to_policy.py", *(argv if argv is not None else sys.argv[1:])]),
            "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(),
-           "task": a.task, "config": a.config, "steps": a.steps, "demos": a.demos, "episodes": a.episodes,
+           "task": a.task, "experiment": a.experiment, "steps": a.steps, "demos": a.demos, "episodes": a.episodes,
            "workers": a.workers, "train_threads": a.train_threads, "passes": []}
     with tempfile.TemporaryDirectory(prefix="kf-ttp-") as tmp:
         work, cache = Path(tmp), Path(tmp) / "compile-cache"
