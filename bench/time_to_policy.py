@@ -10,11 +10,12 @@ Each pass runs the three stages as a user types them, each a subprocess timed fr
 - ``kf-eval --episodes EPISODES --workers WORKERS`` on the run's last checkpoint.
 The first pass is cold: an empty compile cache (a new ``KF_COMPILE_CACHE`` root, and torch's own
 default cache pointed at an empty folder too). The second pass repeats the loop with the cache the
-first one left (a new run folder and new data: only the compile cache carries over). Each stage's
-seconds, the compile's share (kf-train's ``compile.first_step_s`` in losses.json: seconds to the end
-of the first step), the success rate and the 1-minute load average before and after go to
-``--out``, with the command and the commit. Figures are for the machine as it was: run it on an idle
-one (the load average says whether it was).
+first one left (a new run folder and new data: only the compile cache carries over); it also evaluates
+once more on one worker, for the speed-up of ``--workers`` and whether the episodes are the same.
+Each stage's seconds, the compile's share (kf-train's ``compile.first_step_s`` in losses.json:
+seconds to the end of the first step), the success rate and the 1-minute load average before and
+after go to ``--out``, with the command and the commit. Figures are for the machine as it was: run
+it on an idle one (the load average says whether it was).
 """
 
 from __future__ import annotations
@@ -68,6 +69,15 @@ def one_pass(label: str, a, work: Path, cache: Path) -> dict:
     r = json.loads(ev.read_text())
     out["success_rate"], out["successes"] = r["success_rate"], r["successes"]
     out["total_s"] = out["collect_s"] + out["train_s"] + out["eval_s"]
+    if label == "warm" and a.workers > 1:  # the same evaluation on one worker: the speed-up and the same episodes
+        one = work / f"{label}-eval-1.json"
+        out["eval_1worker_s"] = _stage("eval, 1 worker", [str(BIN / "kf-eval"), "--ckpt", str(run), "--env", a.task,
+                                                          "--episodes", str(a.episodes), "--workers", "1", "--json",
+                                                          str(one), "--no-progress"], {**env, "OMP_NUM_THREADS": "1"})
+        r1 = json.loads(one.read_text())
+        out["eval_speedup"] = round(out["eval_1worker_s"] / out["eval_s"], 3)
+        out["eval_same_episodes"] = ([e["actions_sha1"] for e in r["per_episode"]]
+                                     == [e["actions_sha1"] for e in r1["per_episode"]])
     out["load_avg_after"] = os.getloadavg()[0]
     return out
 
@@ -93,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             res["passes"].append(one_pass(label, a, work, cache))
     cold, warm = res["passes"]
     res["warm_total_s"], res["cold_total_s"] = warm["total_s"], cold["total_s"]
-    res["target"] = {"warm_total_s_max": 300, "success_rate_min": 0.8, "warm_first_step_s_max": 20}
+    res["target"] = {"warm_total_s_max": 300, "success_rate_min": 0.8, "warm_first_step_s_max": 20, "eval_speedup_min": 1.7}
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
