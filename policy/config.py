@@ -399,11 +399,15 @@ def _experiments() -> dict[str, Experiment]:
                                  ("metaworld-hammer", _MW_DATA.format(task="metaworld-hammer", short="hammer"), ()),
                                  ("metaworld-dial-turn", _MW_DATA.format(task="metaworld-dial-turn", short="dial-turn"), ())):
             steps = 4000 if task.startswith("dexart") else 1500
-            out.append(Experiment(f"h16-{task}-{v}", cfg, ("model.n_action_steps=8", "train.num_threads=1", *sets, *extra),
+            # compiled: an eager T = 16 step (8 observation frames of 512 points) took > 3 s here, so even a
+            # 1500-step run pays for the compile (train.compile=auto judges by `small`'s step)
+            out.append(Experiment(f"h16-{task}-{v}", cfg, ("model.n_action_steps=8", "train.num_threads=1",
+                                                           "train.compile=true", *sets, *extra),
                                   steps, data, "the T = 16 table (docs/benchmarks.md)"))
             if v == "koopmanflow":  # the latency sweep's rtc cells at T = 16: prefixes up to half the executed 8
-                out.append(Experiment(f"h16-{task}-rtc", cfg, ("model.n_action_steps=8", "train.num_threads=1", *sets,
-                                                               "model.rtc_max_delay=4"), steps, data,
+                out.append(Experiment(f"h16-{task}-rtc", cfg, ("model.n_action_steps=8", "train.num_threads=1",
+                                                               "train.compile=true", *sets, "model.rtc_max_delay=4"),
+                                      steps, data,
                                       "T = 16 trained for real-time chunking (prefixes up to 4 of 8 executed): the latency sweep"))
     out.append(Experiment("rtc-metaworld", "small", (*_T4, "train.num_threads=1", "model.rtc_max_delay=2"), 1500,
                           _MW_DATA.format(task="metaworld-<task>", short="<task>"),
