@@ -54,11 +54,11 @@ for v in $VARIANTS; do
     cp "$ladder_out" "$out"  # the ladder's evaluation of the same checkpoint with the same seeds
   fi
   [ -f "$out" ] || stage "eval $TASK $v" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$TASK" --episodes "$EPISODES" \
-    "${inst[@]}" --json "$out" --no-progress
+    ${inst[@]+"${inst[@]}"} --json "$out" --no-progress
 done
 for k in $NFES; do
   out=results/experiments/ablation/$TASK-full-nfe$k.json
   [ -f "$out" ] || stage "eval $TASK full NFE $k" $NICE "$BIN/kf-eval" --ckpt "runs/ablation/$TASK-full" --env "$TASK" \
-    --episodes "$EPISODES" --nfe "$k" "${inst[@]}" --json "$out" --no-progress
+    --episodes "$EPISODES" --nfe "$k" ${inst[@]+"${inst[@]}"} --json "$out" --no-progress
 done
 echo "ablations done: results/experiments/ablation/"

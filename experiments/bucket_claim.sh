@@ -46,7 +46,7 @@ for cell in $CELLS; do
   trap 'rm -rf "$run.lock"' EXIT
   if [ ! -f "$run/done" ]; then
     stage "train $cell" $NICE "$BIN/kf-train" --experiment "bucket-claim-$method" --data "$data" --val-data "$val" \
-      "${steps[@]}" --seed "$seed" --name dexart-bucket --out "$run" --no-progress
+      ${steps[@]+"${steps[@]}"} --seed "$seed" --name dexart-bucket --out "$run" --no-progress
     touch "$run/done"
   fi
   for inst in seen unseen; do

@@ -54,7 +54,7 @@ for cell in $CELLS; do
     out=results/$GROUP/$name.json iflag=()
     [ "$inst" = none ] || { out=results/$GROUP/$name-$inst.json; iflag=(--instances "$inst"); }
     [ -f "$out" ] || stage "eval $name $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$task" \
-      --episodes "$EPISODES" "${iflag[@]}" --workers "$WORKERS" --json "$out" --no-progress
+      --episodes "$EPISODES" ${iflag[@]+"${iflag[@]}"} --workers "$WORKERS" --json "$out" --no-progress
   done
   rm -rf "$run.lock"
 done

@@ -54,7 +54,7 @@ for task in $TASKS; do
     trap 'rmdir "$run.lock" 2>/dev/null || true' EXIT
     if [ ! -f "$run/done" ]; then
       stage "train $task $method" $NICE "$BIN/kf-train" --experiment "$exp" --data "$data" --val-data "$val" \
-        "${steps[@]}" --seed "$SEED" --name "$task-$method$suffix" --out "$run" --no-progress $TRAIN_ARGS
+        ${steps[@]+"${steps[@]}"} --seed "$SEED" --name "$task-$method$suffix" --out "$run" --no-progress $TRAIN_ARGS
       touch "$run/done"
     fi
     insts=seen; case "$task" in dexart-*) insts="seen unseen" ;; esac
@@ -62,7 +62,7 @@ for task in $TASKS; do
       out=$results/$task-$method$suffix.json; iflag=()
       case "$task" in dexart-*) out=$results/$task-$method-$inst$suffix.json; iflag=(--instances "$inst") ;; esac
       [ -f "$out" ] || stage "eval $task $method $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$task" \
-        --episodes "$EPISODES" "${iflag[@]}" --json "$out" --no-progress
+        --episodes "$EPISODES" ${iflag[@]+"${iflag[@]}"} --json "$out" --no-progress
     done
     rmdir "$run.lock"
   done

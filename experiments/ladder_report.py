@@ -76,6 +76,13 @@ def mask_text(ck: dict) -> str | None:
     return f"kept {','.join(map(str, m['bins_kept']))} / var {var}"
 
 
+def _sub(results: Path, name: str) -> Path:
+    """``results/experiments/<name>`` (today's layout), or ``<results>/<name>`` for a folder kept in the
+    earlier one (``--results results/experiments/held-out-one``)."""
+    today = results / "experiments" / name
+    return today if today.is_dir() or not (results / name).is_dir() else results / name
+
+
 def _stem(col_stem: str, method: str) -> str:
     return col_stem.format(m=method) if "{m}" in col_stem else f"{col_stem}-{method}"
 
@@ -92,14 +99,14 @@ def ablations(results: Path) -> dict:
     (around the earlier default). The default's "with L_decoupled" row is that set's "full" cell
     when it has no file of its own (the same configuration)."""
     tasks = sorted({p.name.rsplit("-full", 1)[0].removesuffix("-dec05")
-                    for p in (results / "experiments" / "ablation").glob("*-full.json")})
+                    for p in (_sub(results, "ablation")).glob("*-full.json")})
     out = {}
     for task in tasks:
         for prefix, table, name in (("", ABLATIONS, task), ("dec05-", ABLATIONS_DEC05, f"{task}, with L_decoupled")):
-            rows = {label: _cell(results / "experiments" / "ablation" / f"{task}-{prefix}{v}.json") for v, label in table}
+            rows = {label: _cell(_sub(results, "ablation") / f"{task}-{prefix}{v}.json") for v, label in table}
             if not prefix and rows[DEC_ROW] is None:
-                rows[DEC_ROW] = _cell(results / "experiments" / "ablation" / f"{task}-dec05-full.json")
-            nfe = {f"KoopmanFlow NFE {k}": _cell(results / "experiments" / "ablation" / f"{task}-{prefix}full-nfe{k}.json") for k in (2, 5, 10)}
+                rows[DEC_ROW] = _cell(_sub(results, "ablation") / f"{task}-dec05-full.json")
+            nfe = {f"KoopmanFlow NFE {k}": _cell(_sub(results, "ablation") / f"{task}-{prefix}full-nfe{k}.json") for k in (2, 5, 10)}
             if any(c is not None for c in nfe.values()):  # the NFE sweep where it was run
                 rows.update(nfe)
             if any(c is not None for c in rows.values()):
@@ -127,7 +134,7 @@ def seeds(results: Path) -> dict:
             c0 = _cell(results / "ladder" / f"{stem}.json")
             if c0 is not None:
                 cells[0] = c0
-            for f in sorted((results / "experiments" / "seeds").glob(f"{stem}-seed*.json")):
+            for f in sorted((_sub(results, "seeds")).glob(f"{stem}-seed*.json")):
                 seed = f.stem.rsplit("-seed", 1)[1]
                 if seed.isdigit():
                     cells[int(seed)] = _cell(f)

@@ -61,6 +61,22 @@ def _unreadable(e: Exception) -> str:
             "request's fields")
 
 
+class _Once:
+    """A request's ``done``, answered at most once: should a batch fail after some of its replies went
+    out, the worker's fallback refusal reaches only the requests still unanswered."""
+
+    __slots__ = ("fn", "called")
+
+    def __init__(self, fn: Done):
+        self.fn, self.called = fn, False
+
+    def __call__(self, answer: ActReply | ErrorReply) -> None:
+        if self.called:
+            return
+        self.called = True
+        self.fn(answer)
+
+
 class _ZenohDone:
     """The ``done`` of one act query: encodes the typed answer into its reply, then drops the query.
     A failed reply raises (the server then does not count it as replied)."""
@@ -155,7 +171,7 @@ class PolicyServer:
 
     def __init__(self, policy: Policy, session: zenoh.Session, config: ServerConfig | None = None, *,
                  telemetry=None, loader: Callable[[str | None], Policy] | None = None):
-        """``telemetry``: an optional ServerTelemetry (server/telemetry.py) told about every served chunk
+        """``telemetry``: an optional ServerTelemetry (koopmanflow/telemetry/server.py) told about every served chunk
         after its reply went out (it only queues; the logging runs on its own thread).
         ``loader(ckpt)``: makes the Policy a reload asks for (ckpt None: the one started with, read again)."""
         self.policy = policy
@@ -292,6 +308,7 @@ class PolicyServer:
         held against max_message_bytes and max_queue_bytes. ``arrived``: its ``time.perf_counter()`` at arrival
         (None: now), from which queue_ms, total_ms and the observation's age count."""
         t_arr = time.perf_counter() if arrived is None else arrived
+        done = _Once(done)
         self.stats.arrived()
         if self._stopped.is_set():
             return self._refuse(done, OVERLOADED, "the replica is shutting down; retry on another replica")
@@ -322,8 +339,14 @@ class PolicyServer:
             if full:
                 self._refuse(done, OVERLOADED, f"the queue holds {self.config.max_queue_bytes} bytes of requests; "
                                                "retry later or on another replica")
-            else:
-                self._queue.put((done, t_arr, request, obs, n))
+                return
+            with self._lock:  # stop() sets _stopped under this lock: a put before it precedes the stop marker
+                stopping = self._stopped.is_set()
+                if not stopping:
+                    self._queue.put((done, t_arr, request, obs, n))
+            if stopping:  # stop() began while this request was validated: refused, never left unanswered
+                self._release_bytes(n)
+                self._refuse(done, OVERLOADED, "the replica is shutting down; retry on another replica")
 
     def reject(self, error: ProtocolError, done: Done | None = None) -> None:
         """A request a front end could not read, so never submitted: counted as arrived and refused, as
@@ -509,9 +532,12 @@ class PolicyServer:
                 log.debug("reply to %s failed: %s", req.id, e)
             served.append((i, req, queue_ms, total_ms))
         if self.telemetry is not None:  # after every reply of the batch went out: queue puts only
-            for i, req, queue_ms, total_ms in served:
-                self.telemetry.chunk(req.recording, self.replica, req.step if req.rec_step is None else req.rec_step,
-                                     e_inv[i], e_var[i], nfe, n, queue_ms, infer_ms, total_ms)
+            try:
+                for i, req, queue_ms, total_ms in served:
+                    self.telemetry.chunk(req.recording, self.replica, req.step if req.rec_step is None else req.rec_step,
+                                         e_inv[i], e_var[i], nfe, n, queue_ms, infer_ms, total_ms)
+            except Exception:  # the recording loses this batch; the replies went out
+                log.error("telemetry failed on a batch:\n%s", traceback.format_exc())
 
     def _too_old(self, req, t_arr: float) -> bool:
         limit = self.config.max_obs_age_ms
@@ -525,6 +551,8 @@ class PolicyServer:
                 f"{self.config.max_obs_age_ms:g} ms old (kf-serve --max-obs-age-ms): send a fresh one")
 
     def _refuse(self, done: Done, code: str, message: str, request_id=None, version: int | None = None) -> None:
+        if isinstance(done, _Once) and done.called:  # answered already (a batch that failed after replying)
+            return
         self.stats.error(code)
         try:
             done(ErrorReply(code=code, message=message, id=request_id, replica=self.replica, v=version or BASE_VERSION))

@@ -211,3 +211,14 @@ def test_the_t16_table_gathers_variants_tasks_and_seeds(tmp_path):
     assert "| KoopmanFlow, onestep | not run | not run | 80 / 60 (70) [kept 0,1 / var 2,3,4, MSE 0.001] | not run |" in md
     assert "| cfm | not run | not run | 40 [no HKFFN, MSE 0.001] | not run |" in md
     assert "| KoopmanFlow, forecast | dexart-bucket seen, seed 0 | 0.250 | 0.050 |" in out
+
+
+def test_a_results_folder_in_the_earlier_layout_still_makes_its_tables(tmp_path):
+    res = tmp_path / "held-out-one"  # ablation/ and seeds/ beside ladder/, as the earlier ladder kept them
+    _result(res / "ablation" / "metaworld-lever-pull-full.json", 45)
+    for i, t in enumerate(METAWORLD):
+        _result(res / "ladder" / f"metaworld-{t}-koopmanflow.json", 40)
+        _result(res / "seeds" / f"metaworld-{t}-koopmanflow-seed1.json", 30)
+    _, summary = report(res)
+    assert summary["ablations"]["metaworld-lever-pull"]["KoopmanFlow (default)"]["successes"] == 45
+    assert summary["seeds"]["KoopmanFlow (w/o L_decoupled) NFE 1"]["MetaWorld mean"] == 70.0

@@ -155,3 +155,49 @@ def test_a_request_that_never_was_bytes_is_held_to_the_size_of_its_zenoh_encodin
         server.submit(req, done)
         rep = done.wait()[0]
         assert isinstance(rep, ActReply) if ok else (rep.code == TOO_LARGE and f"is {size} bytes" in rep.message)
+
+
+class _FailingTelemetry:
+    def chunk(self, *a, **k):
+        raise RuntimeError("the recording's disk is full")
+
+
+def test_a_batch_that_fails_after_replying_answers_each_request_once(serve_dummy, monkeypatch):
+    server, _ = serve_dummy(DummyPolicy())
+    server.telemetry = _FailingTelemetry()  # raises after the replies went out
+    a = Answers()
+    server.submit(ActRequest(id=1, obs=dummy_obs(0.5)), a)
+    (rep,) = a.wait()
+    assert isinstance(rep, ActReply)
+    import koopmanflow.server.policy_server as ps
+
+    def boom(self, policy, meta, ckpt, nfe, items, t_start, _orig=ps.PolicyServer._infer_group):
+        _orig(self, policy, meta, ckpt, nfe, items, t_start)  # replies ...
+        raise RuntimeError("then fails")  # ... and the worker's fallback must not answer again
+
+    monkeypatch.setattr(ps.PolicyServer, "_infer_group", boom)
+    b = Answers()
+    server.submit(ActRequest(id=2, obs=dummy_obs(0.5)), b)
+    b.wait()
+    time.sleep(0.3)
+    assert len(b.got) == 1 and isinstance(b.got[0], ActReply)
+    assert server.stats.snapshot()["errors"].get(INTERNAL, 0) == 0
+
+
+def test_a_request_that_races_stop_is_refused_not_left_unanswered(serve_dummy, monkeypatch):
+    server, _ = serve_dummy(DummyPolicy())
+    import koopmanflow.server.policy_server as ps
+
+    def validate_then_stop(req, meta, wording=None, _orig=ps.validate_obs):
+        out = _orig(req, meta, wording)
+        threading.Thread(target=server.stop).start()  # stop() begins while this request is in submit
+        time.sleep(0.5)
+        return out
+
+    monkeypatch.setattr(ps, "validate_obs", validate_then_stop)
+    a = Answers()
+    server.submit(ActRequest(id=7, obs=dummy_obs(0.5)), a)
+    (rep,) = a.wait(timeout=15)
+    time.sleep(0.3)
+    assert len(a.got) == 1 and isinstance(rep, ErrorReply) and rep.code == OVERLOADED
+    assert server._queued_bytes == 0
