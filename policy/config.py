@@ -212,7 +212,8 @@ class TrainConfig:
     """torch.compile the encoders and the velocity field of the student and the EMA teacher for the
     training step (validation and checkpoints stay eager). true | false | auto (`small`): compile when
     the run's steps pay for it, from COMPILE_AUTO_STEPS["cold"] (3000) steps with an empty compile
-    cache and ["warm"] (500) with a warm one (kf-train's own cache; measured: results/bench/compile_cache.json,
+    cache and ["warm"] (500) with a warm one, divided by the step's size against `small`'s
+    (train.step_cost: 16x for small-h16) (kf-train's own cache; measured: results/bench/compile_cache.json,
     results/bench/train.json). A compile happens at start and once more when the frequency mask
     freezes. Where the compiler fails, training goes on eagerly with a warning."""
 

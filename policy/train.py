@@ -112,16 +112,25 @@ def compile_cache_dir(model_cfg: dict, train_cfg: dict, obs_spec: dict, action_d
     return root / digest
 
 
-def decide_compile(setting, steps_left: int, warm: bool) -> tuple[bool, str]:
+def step_cost(model_cfg, batch_size: int) -> float:
+    """A step's cost relative to `small`'s (T = 4, 2 observation frames, batch 128), from the shapes alone:
+    the point-cloud encoder scales with the frames, the DiT and the HKFFN with the chunk, both with the
+    batch. Static on purpose: whether a run compiles never depends on how fast the machine was."""
+    return (batch_size / 128) * (model_cfg.n_obs_steps / 2) * (model_cfg.horizon / 4)
+
+
+def decide_compile(setting, steps_left: int, warm: bool, cost: float = 1.0) -> tuple[bool, str]:
     """(compile?, why) for ``train.compile``: true / false as given; auto: when the steps left reach
-    COMPILE_AUTO_STEPS of the cache's state (a compile costs more than it saves below that)."""
+    COMPILE_AUTO_STEPS of the cache's state, divided by the step's ``cost`` relative to `small`'s (a
+    compile costs more than it saves below that; a heavier step pays for it sooner)."""
     if setting != "auto":
         return bool(setting), f"train.compile={str(bool(setting)).lower()}"
-    need = COMPILE_AUTO_STEPS["warm" if warm else "cold"]
     state = "warm" if warm else "cold"
+    need = max(1, math.ceil(COMPILE_AUTO_STEPS[state] / max(cost, 1e-6)))
+    at = "" if cost == 1.0 else f" at {cost:g}x small's step"
     if steps_left >= need:
-        return True, f"auto: {steps_left} steps >= {need} with a {state} compile cache"
-    return False, f"auto: {steps_left} steps < {need} with a {state} compile cache (eager is quicker)"
+        return True, f"auto: {steps_left} steps >= {need} with a {state} compile cache{at}"
+    return False, f"auto: {steps_left} steps < {need} with a {state} compile cache{at} (eager is quicker)"
 
 
 def use_compile_cache(path: Path) -> bool:
@@ -417,7 +426,7 @@ def train(data: str | Path | list, config: str | None, out: str | Path, *, steps
     if tc.compile:
         cache = compile_cache_dir(run_cfg["model"], run_cfg["train"], d.obs_spec, d.buf.action_dim)
         warm = use_compile_cache(cache)
-        compiled, why = decide_compile(tc.compile, tc.steps - start, warm)
+        compiled, why = decide_compile(tc.compile, tc.steps - start, warm, step_cost(mc, tc.batch_size))
         compile_info = {"setting": tc.compile, "compiled": compiled, "why": why, "cache_dir": str(cache), "warm": warm}
         history["compile"] = compile_info
         if rank == 0:

@@ -248,6 +248,13 @@ def test_compile_auto_decides_by_the_steps_and_the_cache():
     assert decide_compile("auto", warm, warm=True)[0] and not decide_compile("auto", warm - 1, warm=True)[0]
     assert decide_compile(True, 1, warm=False) == (True, "train.compile=true")
     assert decide_compile(False, 10**6, warm=True)[0] is False
+    # a heavier step pays for the compile sooner: T = 16 with 8 frames (16x small's shapes) at 1500 steps
+    from koopmanflow.policy.train import step_cost
+
+    h16 = get_preset("small-h16")
+    cost = step_cost(h16.model, h16.train.batch_size)
+    assert cost == 16.0 and step_cost(get_preset("small").model, 128) == 1.0
+    assert decide_compile("auto", 1500, warm=False, cost=cost)[0] and not decide_compile("auto", 1500, warm=False)[0]
     with pytest.raises(ConfigError, match="compile must be"):
         p = get_preset("tiny")
         p.train.compile = "sometimes"
