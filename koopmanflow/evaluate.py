@@ -124,11 +124,13 @@ def _open_source(where: dict):
     return InProcessSource(policy)
 
 
-def _run_parallel(argv: list[str], seeds: list[int], workers: int):
-    """The episodes in ``workers`` kf-eval processes (``argv``: the run's flags; each adds ``--part`` and
-    every workers-th seed), each with its own env and source; their part files merged in seed order, so the
-    summary is the sequential run's (the same seeds, the same per-episode digests). Parts are JSON
-    files: nothing crosses between the processes but the command line and JSON."""
+def _run_parallel(argv: list[str], seeds: list[int], workers: int, run_here=None):
+    """The episodes in ``workers`` parts, each with its own env and source: every workers-th seed. Part 0
+    runs here (``run_here(seeds, part_path)``, while the others start: a process's start-up is not
+    paid twice on the critical path), the others in kf-eval processes (``argv``: the run's flags; each
+    adds ``--part``). The part files are merged in seed order, so the summary is the sequential run's
+    (the same seeds, the same per-episode digests). Parts are JSON files: nothing crosses between the
+    processes but the command line and JSON."""
     import tempfile
     from types import SimpleNamespace
 
@@ -137,7 +139,7 @@ def _run_parallel(argv: list[str], seeds: list[int], workers: int):
     exe = str(Path(sys.executable).parent / "kf-eval")
     with tempfile.TemporaryDirectory(prefix="kf-eval-") as tmp:
         procs, paths = [], []
-        for w in range(workers):
+        for w in range(1 if run_here is not None else 0, workers):
             mine = seeds[w::workers]
             if not mine:
                 continue
@@ -147,6 +149,16 @@ def _run_parallel(argv: list[str], seeds: list[int], workers: int):
             env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
             procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env))
             paths.append(path)
+        if run_here is not None:
+            path = Path(tmp) / "part-0.json"
+            try:
+                run_here(seeds[0::workers], path)
+            except BaseException:
+                for p in procs:  # never leave the other parts running behind a failed one
+                    p.kill()
+                    p.wait()
+                raise
+            paths.insert(0, path)
         errors = []
         for p in procs:
             _, err = p.communicate()
@@ -235,7 +247,20 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
                     argv += [flag, str(val)]
             if realtime:
                 argv.append("--realtime")
-            summary, md = _run_parallel(argv, seeds, workers)
+            def run_here(mine: list[int], path: Path) -> None:  # part 0, in this process
+                env = make_env(env_id, instances, render=False)
+                try:
+                    source = _open_source(where)
+                    try:
+                        s = run_episodes(env, source, seeds=mine, video_dir=None, progress=False, **run_kw)
+                        _write_part(str(path), s, source.metadata)
+                    finally:
+                        if remote:
+                            source.close()
+                finally:
+                    env.close()
+
+            summary, md = _run_parallel(argv, seeds, workers, run_here)
         else:
             env = make_env(env_id, instances, render=bool(video))
             try:
