@@ -14,7 +14,8 @@ Cells, each kf-eval's own run (koopmanflow/evaluate.py) on 50 episodes from seed
 its ``--ckpt``; a task without an RTC checkpoint gets no rtc cells. Each cell records success, mean
 time to success, holds, the seam ratio (mean |delta a| at seams over inside chunks) and the largest
 jump. The results file is rewritten after every cell, and a cell already in it is not run again, so
-an interrupted sweep resumes. ``--png`` plots success against delay, one line per strategy and task.
+an interrupted sweep resumes. ``--png`` plots success against delay, one line per strategy and task;
+the tables (success %, the seam ratio in brackets) are printed at the end.
 """
 
 from __future__ import annotations
@@ -130,7 +131,28 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{key}: {r['successes']}/{r['episodes']} ({time.time() - t0:.0f} s)", flush=True)
     if a.png:
         plot(res, Path(a.png))
+    print(markdown(res))
     return 0
+
+
+def markdown(res: dict) -> str:
+    """One table per task and timing mode: a row per strategy, a column per delay (steps, or injected
+    ms), each cell success % with the seam ratio in brackets."""
+    out = []
+    for task in sorted({c["task"] for c in res["cells"].values()}):
+        for mode, key, unit in (("steps", "delay_steps", "d = {:g}"), ("wallclock", "wallclock_ms", "{:g} ms")):
+            cells = [c for c in res["cells"].values() if c["task"] == task and key in c]
+            if not cells:
+                continue
+            cols = sorted({c[key] for c in cells})
+            out += [f"{task}, {'--delay-steps' if mode == 'steps' else '--realtime, --inject-delay-ms'}:", "",
+                    "| strategy | " + " | ".join(unit.format(v) for v in cols) + " |", "| --- |" + " --- |" * len(cols)]
+            for st in sorted({c["strategy"] for c in cells}):
+                by = {c[key]: c for c in cells if c["strategy"] == st}
+                out.append(f"| {st} | " + " | ".join(
+                    f"{100 * by[v]['success_rate']:g} ({by[v]['seam_ratio']:.2f})" if v in by else "" for v in cols) + " |")
+            out.append("")
+    return "\n".join(out)
 
 
 def plot(res: dict, png: Path) -> None:
