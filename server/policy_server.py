@@ -525,10 +525,12 @@ class PolicyServer:
                            batch=n, nfe=nfe, checkpoint=ckpt, episode=req.episode, step=req.step,
                            obs_age_ms=None if req.obs_age_ms is None else req.obs_age_ms + total_ms,
                            prefix_used=bool(used[i]), v=req.v)
+            # counted before it is sent: a client that reads the stats right after its reply sees it
+            self.stats.replied(queue_ms, total_ms)
             try:
                 done(rep)
-                self.stats.replied(queue_ms, total_ms)
             except Exception as e:  # the querier may be gone; nothing to answer
+                self.stats.unreplied()
                 log.debug("reply to %s failed: %s", req.id, e)
             served.append((i, req, queue_ms, total_ms))
         if self.telemetry is not None:  # after every reply of the batch went out: queue puts only

@@ -56,6 +56,11 @@ class ServerStats:
             self._queue.append(queue_ms)
             self._total.append(total_ms)
 
+    def unreplied(self) -> None:
+        """A reply counted by ``replied`` that could not be sent after all (the querier was gone)."""
+        with self._lock:
+            self.ok -= 1
+
     def snapshot(self) -> dict:
         with self._lock:
             return {
