@@ -385,23 +385,15 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(lad, abl))
     print()
     print(markdown_compact(lad))
-    if sd:
-        print()
-        print("MetaWorld and dexart-laptop over training seeds (success % per seed, seed 0 first; the mean in brackets):")
-        print()
-        print(markdown_seeds(sd))
-    bc = bucket_claim(results)
-    if bc:
-        print()
-        print("The pre-registered dexart-bucket test (success %; pooled over the cells):")
-        print()
-        print(markdown_claim(bc))
-    t16 = h16(results)
-    if t16:
-        print()
-        print("T = 16, 8 executed (success %, seed 0 first; [frozen mask of the first seed, held-out MSE]):")
-        print()
-        print(markdown_h16(t16))
+    bc, t16 = bucket_claim(results), h16(results)
+    for data, title, md in (
+            (sd, "MetaWorld and dexart-laptop over training seeds (success % per seed, seed 0 first; the mean in "
+                 "brackets):", markdown_seeds),
+            (bc, "The pre-registered dexart-bucket test (success %; pooled over the cells):", markdown_claim),
+            (t16, "T = 16, 8 executed (success %, seed 0 first; [frozen mask of the first seed, held-out MSE]):",
+             markdown_h16)):
+        if data:
+            print(f"\n{title}\n\n{md(data)}")
     if a.json:
         Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "bucket_claim": bc, "h16": t16,
                                             "paper": PAPER}, indent=1) + "\n")
