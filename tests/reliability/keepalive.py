@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--out", default="results/reliability/keepalive.json")
     a = ap.parse_args(argv)
-    res = {"command": " ".join(["python", "tests/reliability/keepalive.py", *(argv if argv is not None else sys.argv[1:])]),
+    res = {"command": " ".join(["python", "-m", "tests.reliability.keepalive", *(argv if argv is not None else sys.argv[1:])]),
            "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_before": os.getloadavg()[0],
            "link": "TCP loopback", "runs": []}
     with tempfile.TemporaryDirectory() as tmp:
