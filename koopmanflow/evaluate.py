@@ -236,6 +236,20 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
         else:
             where = {"ckpt": str(ckpt), "nfe": nfe, "threads": threads}
         seeds = list(seed_list) if seed_list else list(range(seed, seed + episodes))
+
+        def run_in_process(mine: list[int], video_dir, show: bool):
+            """These seeds' episodes in this process, on an env and a source of its own: (summary, metadata)."""
+            env = make_env(env_id, instances, render=bool(video_dir))
+            try:
+                source = _open_source(where)
+                try:
+                    return run_episodes(env, source, seeds=mine, video_dir=video_dir, progress=show, **run_kw), source.metadata
+                finally:
+                    if remote:
+                        source.close()
+            finally:
+                env.close()
+
         if workers > 1:
             argv = ["--env", env_id, "--threads", str(threads), "--delay-steps", str(delay_steps), "--blend", blend]
             argv += ["--connect", *where["connect"], "--mode", where["mode"]] if "connect" in where else ["--ckpt", str(ckpt)]
@@ -247,35 +261,16 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
                     argv += [flag, str(val)]
             if realtime:
                 argv.append("--realtime")
+
             def run_here(mine: list[int], path: Path) -> None:  # part 0, in this process
-                env = make_env(env_id, instances, render=False)
-                try:
-                    source = _open_source(where)
-                    try:
-                        s = run_episodes(env, source, seeds=mine, video_dir=None, progress=False, **run_kw)
-                        _write_part(str(path), s, source.metadata)
-                    finally:
-                        if remote:
-                            source.close()
-                finally:
-                    env.close()
+                _write_part(str(path), *run_in_process(mine, None, False))
 
             summary, md = _run_parallel(argv, seeds, workers, run_here)
         else:
-            env = make_env(env_id, instances, render=bool(video))
-            try:
-                source = _open_source(where)
-                try:
-                    summary = run_episodes(env, source, seeds=seeds, video_dir=video, progress=progress, **run_kw)
-                    md = source.metadata
-                    if part:
-                        _write_part(part, summary, md)
-                        return {}
-                finally:
-                    if remote:
-                        source.close()
-            finally:
-                env.close()
+            summary, md = run_in_process(seeds, video, progress)
+            if part:
+                _write_part(part, summary, md)
+                return {}
     finally:
         if server is not None:
             server.send_signal(signal.SIGINT)

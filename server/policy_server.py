@@ -62,8 +62,8 @@ def _unreadable(e: Exception) -> str:
 
 
 class _Once:
-    """A request's ``done``, answered at most once: should a batch fail after some of its replies went
-    out, the worker's fallback refusal reaches only the requests still unanswered."""
+    """A request's ``done``, answered at most once; ``called`` tells the worker's fallback (a batch that
+    failed after some of its replies went out) which requests are still unanswered."""
 
     __slots__ = ("fn", "called")
 
@@ -455,7 +455,8 @@ class PolicyServer:
             except Exception:  # never let the worker die: answer everything in the batch
                 log.error("worker failed on a batch:\n%s", traceback.format_exc())
                 for done, *_ in batch:
-                    self._refuse(done, INTERNAL, "the server failed on this batch; see the server log")
+                    if not done.called:  # a part of the batch may have been answered before the failure
+                        self._refuse(done, INTERNAL, "the server failed on this batch; see the server log")
             if stop:
                 return
 
@@ -553,8 +554,6 @@ class PolicyServer:
                 f"{self.config.max_obs_age_ms:g} ms old (kf-serve --max-obs-age-ms): send a fresh one")
 
     def _refuse(self, done: Done, code: str, message: str, request_id=None, version: int | None = None) -> None:
-        if isinstance(done, _Once) and done.called:  # answered already (a batch that failed after replying)
-            return
         self.stats.error(code)
         try:
             done(ErrorReply(code=code, message=message, id=request_id, replica=self.replica, v=version or BASE_VERSION))
