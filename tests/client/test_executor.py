@@ -141,16 +141,26 @@ def test_bad_schedule_parameters_are_refused():
 # ---- delays, joins, seams, generations ----
 
 class SeqSource(StepSource):
-    """Chunk n (the n-th request) holds 100 * n + its index, so a join's mixture is visible."""
+    """Chunk n holds 100 * n + its index, so a join's mixture is visible. With ``plan`` (the steps
+    the executor asks at, in order) n is the asked step's place in it: requests in flight together
+    run on the executor's threads in either order, so numbering by call order would race. Without
+    it, n counts calls (for tests whose requests never overlap)."""
 
-    def __init__(self, **kw):
+    def __init__(self, plan=None, **kw):
         super().__init__(**kw)
-        self.n = 0
+        self.plan, self.n, self._lock = plan, 0, threading.Lock()
+
+    def number(self, step):
+        if self.plan is not None:
+            assert step in self.plan, f"asked at step {step}, outside the plan {self.plan}"
+            return self.plan.index(step)
+        with self._lock:
+            self.n += 1
+            return self.n - 1
 
     def act(self, obs, *, step=0, **kw):
         c = super().act(obs, step=step, **kw)
-        c.actions = (100.0 * self.n + np.arange(T, dtype=np.float32))[:, None].repeat(A, 1)
-        self.n += 1
+        c.actions = (100.0 * self.number(step) + np.arange(T, dtype=np.float32))[:, None].repeat(A, 1)
         return c
 
 
@@ -186,13 +196,13 @@ def test_a_delay_of_d_steps_at_t_4_executes_what_the_kinetix_protocol_does():
 
         def act(self, obs, *, step=0, **kw):
             self.asked.append(step)
-            a = (100.0 * self.n + np.arange(4, dtype=np.float32))[:, None].repeat(A, 1)
-            self.n += 1
+            a = (100.0 * self.number(step) + np.arange(4, dtype=np.float32))[:, None].repeat(A, 1)
             return Chunk(actions=a, energy_inv=np.zeros(4), energy_var=np.zeros(4), step=step)
 
-    for d, want_asked, want in ((2, [0, 1, 3, 5], [0, 1, 2, 102, 103, 202, 203, 302]),
-                                (3, [0, 1, 2, 3], [0, 1, 2, 3, 103, 203, 303, 403])):
-        src = Four()
+    for d, plan, want in ((2, [0, 1, 3, 5, 7], [0, 1, 2, 102, 103, 202, 203, 302]),
+                          (3, list(range(8)), [0, 1, 2, 3, 103, 203, 303, 403])):
+        want_asked = plan[:4]
+        src = Four(plan=plan)
         ex = ChunkExecutor(src, None, None, delay_steps=d)
         acts = [float(ex.act(OBS, t)[0][0]) for t in range(8)]
         assert src.asked[:4] == want_asked and acts == want, (d, src.asked, acts)
@@ -211,7 +221,7 @@ _E = math.exp(-0.01)
 ])
 def test_joins_on_the_overlap_by_hand(blend, mix):
     want = [0, 1, 2, 3, *(mix(s, 100 + s - 4) for s in (4, 5, 6, 7))]  # chunk 1 holds 100 + index, index 0 at step 4
-    src = SeqSource()
+    src = SeqSource(plan=[0, 4])
     ex = ChunkExecutor(src, None, None, blend=blend)
     acts = [float(ex.act(OBS, t)[0][0]) for t in range(8)]
     assert acts == pytest.approx(want, rel=1e-6)
@@ -219,7 +229,7 @@ def test_joins_on_the_overlap_by_hand(blend, mix):
 
 
 def test_temporal_ensembling_folds_three_predictions():
-    src = SeqSource()
+    src = SeqSource(plan=[0, 2, 4, 6])
     ex = ChunkExecutor(src, None, None, n_action_steps=2, blend="temporal_ensemble")
     acts = [float(ex.act(OBS, t)[0][0]) for t in range(7)]
     assert src.asked[:4] == [0, 2, 4, 6]
@@ -265,7 +275,7 @@ def test_real_time_never_waits_while_the_queue_has_an_action():
 def test_rtc_sends_the_committed_prefix_and_replaces_from_the_first_usable_step():
     class PrefixSource(SeqSource):
         def __init__(self):
-            super().__init__()
+            super().__init__(plan=[0, 2, 6, 10])
             self.prefixes = []
 
         def act(self, obs, *, step=0, prefix=None, **kw):
