@@ -41,6 +41,10 @@ _ROPE_CACHE: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
 
 def _rope_tables(T: int, hd: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    if torch.compiler.is_compiling():
+        # traced as part of the graph (a few constant ops): reading the dict would guard on it (a
+        # recompile once it fills) and inference_mode(False) keeps AOTAutograd from caching the graph
+        return _make_rope_tables(T, hd, dtype, device)
     key = (T, hd, dtype, str(device))
     tab = _ROPE_CACHE.get(key)
     if tab is None:

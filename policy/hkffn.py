@@ -115,6 +115,8 @@ class FourierFilter(nn.Module):
         self.frozen.fill_(True)
         self._frozen = True
         self._P = None
+        if self.cache_projector:  # built here, not in the first compiled call after it (a recompile)
+            self._frozen_projector(torch.float32, self.mask.device)
 
     def _load_from_state_dict(self, *args, **kwargs):
         super()._load_from_state_dict(*args, **kwargs)

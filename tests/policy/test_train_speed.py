@@ -238,6 +238,39 @@ def test_the_compiled_training_step_gives_the_eager_loss_and_gradients():
     assert len(res[True][2]) == len(res[False][2]) == n_params  # the folded token projection gets its gradient
 
 
+def test_the_compiled_step_compiles_each_graph_once_and_every_graph_is_cacheable():
+    # what a warm start costs: a graph that AOTAutograd cannot cache is compiled in full by every run,
+    # and a recompile the code could avoid is one more graph per run (the RoPE tables' dict and the
+    # frozen projector each caused one, and building the tables under inference_mode(False) a bypass)
+    import torch._dynamo
+    from torch._dynamo.utils import counters
+
+    from koopmanflow.policy import dit
+    from koopmanflow.policy.train import LossModule
+
+    p, model, teacher, obs, x1 = _tiny_case(frozen=False)
+    model.set_shortcuts(Shortcuts.training())
+    teacher.set_shortcuts(Shortcuts.teacher())
+    torch._dynamo.reset()
+    counters.clear()
+    dit._ROPE_CACHE.clear()  # as in a fresh process
+    lm = LossModule(model, compiled=True)
+
+    def step():
+        total, _ = lm(teacher, obs, x1, p.train, torch.Generator().manual_seed(3))
+        total.backward()
+        return counters["stats"]["unique_graphs"]
+
+    before = step()
+    assert step() == before  # warm-up: nothing new on the second call
+    model.freeze_frequency_masks()
+    teacher.freeze_frequency_masks()
+    frozen = step()
+    assert frozen > before  # the frozen mask is a new graph (once)
+    assert step() == frozen and step() == frozen
+    assert counters["aot_autograd"].get("autograd_cache_bypass", 0) == 0, dict(counters["aot_autograd"])
+
+
 def test_a_failing_compiler_falls_back_to_eager_with_one_warning(monkeypatch, capsys):
     from koopmanflow.policy import train as train_mod
 
