@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Train and evaluate named experiments (policy/config.py EXPERIMENTS; `kf-train --help` lists them), one
-# cell per EXPERIMENT@TASK@SEED, the way the ladder does: every demonstration trains (the paper's
+# cell per EXPERIMENT@TASK@SEED[@STEPS] (STEPS: another budget than the experiment's, in the run's name), the
+# way the ladder does: every demonstration trains (the paper's
 # counts: 100 for dexart, 10 otherwise, from seed 1000; held-out ones from seed 5000 measure the fit),
 # the run's last checkpoint is evaluated by kf-eval on 50 episodes from seed 100000 (dexart: seen and
-# unseen instances). Runs in runs/<GROUP>/<cell>, results in results/<GROUP>/<cell>[-seen|-unseen].json.
+# unseen instances). Runs in runs/<GROUP>/<cell>, results in results/<GROUP>/<cell>[-seen|-unseen].json, the cell
+# being EXPERIMENT-seedSEED[-stepsSTEPS].
 # Resumable: a finished stage is skipped, a cut training run continues; two lanes may run at once
 # (cells are locked), each with one training thread.
 #   GROUP=h16 CELLS="h16-dexart-bucket-koopmanflow@dexart-bucket@0 h16-metaworld-hammer-cfm@metaworld-hammer@0" experiments/cells.sh
@@ -36,8 +38,10 @@ collect() {  # collect TASK: its demonstrations and held-out ones, once (a lock 
 }
 
 for cell in $CELLS; do
-  IFS=@ read -r exp task seed <<< "$cell"
-  name=$exp-seed$seed run=runs/$GROUP/$exp-seed$seed
+  IFS=@ read -r exp task seed steps <<< "$cell"
+  name=$exp-seed$seed stepflag=()
+  if [ -n "$steps" ]; then name=$name-steps$steps stepflag=(--steps "$steps"); fi
+  run=runs/$GROUP/$name
   collect "$task"
   if stale_lock "$run.lock"; then rm -rf "$run.lock"; fi  # a lane that was stopped (the session ended)
   if ! mkdir "$run.lock" 2>/dev/null; then echo "== skip $name: another lane holds it"; continue; fi
@@ -46,7 +50,7 @@ for cell in $CELLS; do
   if [ ! -f "$run/done" ]; then
     stage "train $name" $NICE "$BIN/kf-train" --data "data/${task#metaworld-}.zarr" \
       --val-data "data/${task#metaworld-}-val.zarr" --experiment "$exp" --seed "$seed" --name "$task" \
-      --out "$run" --no-progress
+      ${stepflag[@]+"${stepflag[@]}"} --out "$run" --no-progress
     touch "$run/done"
   fi
   insts=""; case "$task" in dexart-*) insts="seen unseen" ;; esac

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -284,6 +285,47 @@ def markdown_h16(tab: dict) -> str:
     return "\n".join(lines)
 
 
+BUDGET_METHODS = (("koopmanflow", "KoopmanFlow"), ("cfm", "cfm"))
+
+
+def budget(results: Path) -> dict | None:
+    """The budget-and-seeds table (experiments/budget_seeds.sh): per task, method and budget the cells of
+    every training seed from ``results/budget/ladder-metaworld-<method>-seed<S>-steps<N>.json`` (the task
+    from each file's env), their mean, the spread between seeds (max - min) and their standard deviation."""
+    d = results / "budget"
+    if not d.is_dir():
+        return None
+    out: dict = {}
+    for key, label in BUDGET_METHODS:
+        for f in sorted(d.glob(f"ladder-metaworld-{key}-seed*-steps*.json")):
+            seed, steps = f.stem.removeprefix(f"ladder-metaworld-{key}-seed").split("-steps")
+            task = json.loads(f.read_text()).get("env", "?")
+            row = out.setdefault(task, {}).setdefault(label, {}).setdefault(int(steps), {"seeds": {}})
+            row["seeds"][int(seed)] = _cell(f)
+    for task in out.values():
+        for by_steps in task.values():
+            for row in by_steps.values():
+                pct = [c["success_pct"] for c in row["seeds"].values()]
+                row["mean_pct"] = round(sum(pct) / len(pct), 1)
+                row["spread_pct"] = round(max(pct) - min(pct), 1)
+                row["sd_pct"] = round(statistics.pstdev(pct) if len(pct) > 1 else 0.0, 1)
+    return out or None
+
+
+def markdown_budget(tab: dict) -> str:
+    lines = ["| task | method | steps | success % per seed | mean | spread (max - min) | held-out MSE (mean) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for task, methods in sorted(tab.items()):
+        for label, by_steps in methods.items():
+            for steps, row in sorted(by_steps.items()):
+                seeds = sorted(row["seeds"].items())
+                mse = [c["val_mse_nfe1"] for _, c in seeds if c["val_mse_nfe1"] is not None]
+                lines.append(f"| {task} | {label} | {steps} | " + " / ".join(f"{c['success_pct']:g}" for _, c in seeds)
+                             + f" | {row['mean_pct']:g} | {row['spread_pct']:g} | "
+                             + (f"{sum(mse) / len(mse):.2g}" if mse else "-") + " |")
+    return "\n".join(lines)
+
+
 def _rows_run(lad: dict) -> dict:
     """The ladder's rows with at least one cell run (a method not trained at all gets no row)."""
     return {k: row for k, row in lad.items() if any(c is not None for c in row.values())}
@@ -385,17 +427,18 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(lad, abl))
     print()
     print(markdown_compact(lad))
-    bc, t16 = bucket_claim(results), h16(results)
+    bc, t16, bud = bucket_claim(results), h16(results), budget(results)
     for data, title, md in (
             (sd, "MetaWorld and dexart-laptop over training seeds (success % per seed, seed 0 first; the mean in "
                  "brackets):", markdown_seeds),
             (bc, "The pre-registered dexart-bucket test (success %; pooled over the cells):", markdown_claim),
             (t16, "T = 16, 8 executed (success %, seed 0 first; [frozen mask of the first seed, held-out MSE]):",
-             markdown_h16)):
+             markdown_h16),
+            (bud, "Budget and seeds (experiments/budget_seeds.sh; 50 episodes a cell):", markdown_budget)):
         if data:
             print(f"\n{title}\n\n{md(data)}")
     if a.json:
-        Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "bucket_claim": bc, "h16": t16,
+        Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "bucket_claim": bc, "h16": t16, "budget": bud,
                                             "paper": PAPER}, indent=1) + "\n")
     if a.png:
         plot(lad, Path(a.png))

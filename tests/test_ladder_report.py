@@ -114,7 +114,8 @@ def test_the_seed_table_has_a_laptop_column_only_where_a_laptop_cell_has_two_see
 
 
 def test_the_ladder_scripts_parse():
-    for s in ("experiments/ladder.sh", "experiments/ablations.sh", "experiments/bucket_claim.sh", "experiments/cells.sh"):
+    for s in ("experiments/ladder.sh", "experiments/ablations.sh", "experiments/bucket_claim.sh", "experiments/cells.sh",
+              "experiments/budget_seeds.sh"):
         assert subprocess.run(["bash", "-n", str(ROOT / s)]).returncode == 0, s
 
 
@@ -127,12 +128,13 @@ def _default(script: str, var: str) -> list[str]:
 def test_the_experiment_scripts_name_experiments_not_set_strings():
     from koopmanflow.policy.config import EXPERIMENTS
 
-    for script in ("ladder.sh", "ablations.sh", "bucket_claim.sh", "cells.sh"):
+    for script in ("ladder.sh", "ablations.sh", "bucket_claim.sh", "cells.sh", "budget_seeds.sh"):
         code = [ln for ln in (ROOT / "experiments" / script).read_text().splitlines() if not ln.lstrip().startswith("#")]
         assert not [ln for ln in code if "--set" in ln or "--config" in ln], script
     names = {f"ladder-{fam}-{m}" for fam in ("metaworld", "dexart") for m in _default("ladder.sh", "METHODS")}
     names |= {f"ablation-{fam}{v}" for fam in ("", "dexart-") for v in _default("ablations.sh", "VARIANTS")}
     names |= {"bucket-claim-" + c.rsplit("-seed", 1)[0] for c in _default("bucket_claim.sh", "CELLS")}
+    names |= {f"ladder-metaworld-{m}" for m in _default("budget_seeds.sh", "METHODS")}
     assert names - set(EXPERIMENTS) == set()
 
 
@@ -211,6 +213,24 @@ def test_the_t16_table_gathers_variants_tasks_and_seeds(tmp_path):
     assert "| KoopmanFlow, onestep | not run | not run | 80 / 60 (70) [kept 0,1 / var 2,3,4, MSE 0.001] | not run |" in md
     assert "| cfm | not run | not run | 40 [no HKFFN, MSE 0.001] | not run |" in md
     assert "| KoopmanFlow, forecast | dexart-bucket seen, seed 0 | 0.250 | 0.050 |" in out
+
+
+def test_the_budget_table_gives_each_budget_its_seeds_mean_and_spread(tmp_path):
+    res = tmp_path / "results"
+    d = res / "budget"
+    for seed, (a, b) in enumerate([(40, 30), (10, 35), (25, 33)]):  # seed spread 30 points at 1500, 5 at 4000
+        for steps, n in ((1500, a), (4000, b)):
+            f = d / f"ladder-metaworld-koopmanflow-seed{seed}-steps{steps}.json"
+            _result(f, n)
+            cell = json.loads(f.read_text())
+            cell["env"] = "metaworld-lever-pull"
+            f.write_text(json.dumps(cell))
+    out, summary = report(res)
+    row = summary["budget"]["metaworld-lever-pull"]["KoopmanFlow"]
+    assert row["1500"]["mean_pct"] == 50.0 and row["1500"]["spread_pct"] == 60.0  # 80 / 20 / 50 %
+    assert row["4000"]["spread_pct"] == 10.0 and sorted(row["4000"]["seeds"]) == ["0", "1", "2"]
+    md = section(out, "Budget and seeds (experiments/budget_seeds.sh; 50 episodes a cell):")
+    assert "| metaworld-lever-pull | KoopmanFlow | 1500 | 80 / 20 / 50 | 50 | 60 | 0.001 |" in md
 
 
 def test_a_results_folder_in_the_earlier_layout_still_makes_its_tables(tmp_path):
