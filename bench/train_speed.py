@@ -16,6 +16,8 @@ round-robin (``--rounds`` rounds of ``--steps`` timed steps each, medians), so m
   (tests/policy/test_train_speed.py);
 - ``default``: what kf-train runs at ``small``: the shortcuts and ``train.compile`` (torch.compile of
   the encoders and the velocity field of student and teacher; its compile time is ``warmup_s``);
+- ``bf16``: ``default`` with ``train.precision=bf16`` (the forward passes under autocast to bfloat16);
+  ``speedup_bf16`` is its speed over ``default``, and the quality check adds its held-out MSE;
 - ``filed``: ``plain`` with L_decoupled on, the step as it was when the 3x target was set (``small``
   has trained without L_decoupled since, for its fit); ``speedup_vs_filed`` mixes the
   rearrangements with one loss term fewer and is reported beside ``speedup``, not instead of it.
@@ -23,7 +25,7 @@ Every variant has its frequency masks frozen, as a run has after its warm-up (10
 Each part's share of a step (data loading, encoders, student velocity, EMA teacher, backward,
 optimiser, EMA update) comes from torch.profiler ranges (``kf/...``) over a separate profiled round.
 
-Quality (``--quality-data``): two kf-train runs on the same data and seed, plain and default, for
+Quality (``--quality-data``): kf-train runs on the same data and seed (filed, plain, default, bf16), for
 ``--quality-steps`` steps at batch 128; their held-out NFE-1 MSE (kf-train's own validation, the same
 fixed draws) at equal samples seen is written beside the speeds.
 """
@@ -67,20 +69,21 @@ def synthetic_buffer(state_dim: int, action_dim: int, episodes: int = 100, lengt
     return ReplayBuffer({k: v.astype(np.float32) for k, v in data.items()}, np.arange(1, episodes + 1) * length)
 
 
-# (shortcuts, compile, L_decoupled on). "filed" is the step as it was when the speed target was set: the
+# (shortcuts, compile, L_decoupled on, train.precision). "filed" is the step as it was when the speed target was set: the
 # plain computation with L_decoupled (lambda_dec 0.5), which `small` then trained with; `small` has trained
 # without it since (held-out MSE 0.00042 against 0.00092, results/experiments/diag_fit_gap.json), so the default's
 # speed-up over it mixes the rearrangements with one loss term fewer, and is reported apart.
-VARIANTS = {"filed": (False, False, True), "plain": (False, False, None), "shortcuts": (True, False, None),
-            "default": (True, True, None)}
+VARIANTS = {"filed": (False, False, True, "fp32"), "plain": (False, False, None, "fp32"),
+            "shortcuts": (True, False, None, "fp32"), "default": (True, True, None, "fp32"),
+            "bf16": (True, True, None, "bf16")}
 
 
 class Variant:
     def __init__(self, config: str, buf: ReplayBuffer, shortcuts: bool, compiled: bool = False,
-                 decoupled: bool | None = None, seed: int = 0):
+                 decoupled: bool | None = None, precision: str = "fp32", seed: int = 0):
         p = get_preset(config)
         self.tc, mc = p.train, p.model
-        self.tc.shortcuts, self.tc.compile = shortcuts, compiled
+        self.tc.shortcuts, self.tc.compile, self.tc.precision = shortcuts, compiled, precision
         if decoupled is not None:
             self.tc.use_decoupled = decoupled
         torch.manual_seed(seed)
@@ -117,7 +120,7 @@ class Variant:
 def bench_shape(name: str, config: str, steps: int, rounds: int) -> dict:
     S, A = SHAPES[name]
     buf = synthetic_buffer(S, A)
-    variants = {k: Variant(config, buf, sc, comp, dec) for k, (sc, comp, dec) in VARIANTS.items()}
+    variants = {k: Variant(config, buf, *v) for k, v in VARIANTS.items()}
     batch = variants["plain"].tc.batch_size
     for v in variants.values():
         t0 = time.perf_counter()
@@ -136,18 +139,26 @@ def bench_shape(name: str, config: str, steps: int, rounds: int) -> dict:
     res["speedup_shortcuts"] = round(res["shortcuts"]["samples_per_s"] / res["plain"]["samples_per_s"], 3)
     res["speedup"] = round(res["default"]["samples_per_s"] / res["plain"]["samples_per_s"], 3)
     res["speedup_vs_filed"] = round(res["default"]["samples_per_s"] / res["filed"]["samples_per_s"], 3)
+    res["speedup_bf16"] = round(res["bf16"]["samples_per_s"] / res["default"]["samples_per_s"], 3)
     return res
+
+
+def _commit() -> str:
+    import subprocess
+    r = subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), "rev-parse", "--short", "HEAD"],
+                       capture_output=True, text=True)
+    return r.stdout.strip() or "unknown"
 
 
 def quality(data: str, config: str, steps: int, overrides: list[str]) -> dict:
     out = {"data": data, "config": config, "steps": steps, "overrides": overrides}
     with tempfile.TemporaryDirectory() as tmp:
-        for k in ("filed", "plain", "default"):
-            sc, comp, dec = VARIANTS[k]
+        for k in ("filed", "plain", "default", "bf16"):
+            sc, comp, dec, prec = VARIANTS[k]
             t0 = time.perf_counter()
             h = train(data, config, Path(tmp) / k, steps=steps, overrides=[
                 *overrides, f"train.shortcuts={str(sc).lower()}", f"train.compile={str(comp).lower()}",
-                f"train.ckpt_every={max(1, steps // 3)}",
+                f"train.ckpt_every={max(1, steps // 3)}", f"train.precision={prec}",
                 *([f"train.use_decoupled={str(dec).lower()}"] if dec is not None else [])], progress=False)
             out[k] = {"val": h["val"], "wall_s": round(time.perf_counter() - t0, 1),
                       "final_train_loss": h["train"][-1]["loss"]}
@@ -157,6 +168,8 @@ def quality(data: str, config: str, steps: int, overrides: list[str]) -> dict:
     f = out["filed"]["val"][-1]["val_mse_nfe1"]
     out["val_mse_nfe1_ratio_vs_filed"] = round(b / f, 4)
     out["wall_speedup_vs_filed"] = round(out["filed"]["wall_s"] / out["default"]["wall_s"], 3)
+    out["val_mse_nfe1_ratio_bf16"] = round(out["bf16"]["val"][-1]["val_mse_nfe1"] / b, 4)  # bf16 / default
+    out["wall_speedup_bf16"] = round(out["default"]["wall_s"] / out["bf16"]["wall_s"], 3)
     return out
 
 
@@ -176,19 +189,22 @@ def main() -> int:
     res = {"bench": "train_speed", "command": " ".join(["python", *sys.argv]), "config": a.config,
            "threads": a.threads, "torch": torch.__version__, "machine": platform.machine(),
            "cpus": os.cpu_count(), "load_avg_before": os.getloadavg()[0], "date": time.strftime("%Y-%m-%d %H:%M"),
+           "commit": _commit(),
            "shapes": {}}
     for s in a.shapes:
         res["shapes"][s] = bench_shape(s, a.config, a.steps, a.rounds)
         r = res["shapes"][s]
         print(f"{s}: plain {r['plain']['samples_per_s']} samples/s, shortcuts {r['shortcuts']['samples_per_s']}, "
               f"default (shortcuts + compile) {r['default']['samples_per_s']}: x{r['speedup']}; as filed (plain, "
-              f"with L_decoupled) {r['filed']['samples_per_s']}: x{r['speedup_vs_filed']}", flush=True)
+              f"with L_decoupled) {r['filed']['samples_per_s']}: x{r['speedup_vs_filed']}; bf16 "
+              f"{r['bf16']['samples_per_s']}: x{r['speedup_bf16']} over default", flush=True)
     if a.quality_data:
         res["quality"] = quality(a.quality_data, a.config, a.quality_steps, a.quality_set)
         q = res["quality"]
         print(f"quality on {a.quality_data}, {a.quality_steps} steps: val NFE-1 MSE plain "
               f"{q['plain']['val'][-1]['val_mse_nfe1']:.5f}, default {q['default']['val'][-1]['val_mse_nfe1']:.5f} "
-              f"(ratio {q['val_mse_nfe1_ratio']}); wall x{q['wall_speedup']}", flush=True)
+              f"(ratio {q['val_mse_nfe1_ratio']}); wall x{q['wall_speedup']}; bf16 / default MSE "
+              f"{q['val_mse_nfe1_ratio_bf16']}, wall x{q['wall_speedup_bf16']}", flush=True)
     res["load_avg_after"] = os.getloadavg()[0]
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)

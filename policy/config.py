@@ -216,6 +216,12 @@ class TrainConfig:
     (train.step_cost: 16x for small-h16) (kf-train's own cache; measured: results/bench/compile_cache.json,
     results/bench/train.json). A compile happens at start and once more when the frequency mask
     freezes. Where the compiler fails, training goes on eagerly with a warning."""
+    precision: str = "fp32"
+    """fp32 | bf16 (ours). bf16: the student's and the teacher's forward passes in the training step run
+    under torch.autocast to bfloat16 (matrix products in bfloat16, reductions and losses in float32);
+    weights, gradients, the optimiser, the EMA, validation and checkpoints stay float32, and the DMD's
+    small solves stay float64 (policy/dmd.py). For CPUs with AVX512-BF16 or AMX and for CUDA; on this
+    project's 2-core EPYC the compiled `small` step ran 1.9x faster (results/bench/train.json)."""
 
     def validate(self) -> "TrainConfig":
         if not 0.0 <= self.r_ct < 1.0:
@@ -238,6 +244,8 @@ class TrainConfig:
             raise ConfigError(f"state_noise must be >= 0, got {self.state_noise}")
         if self.shift_aug < 0:
             raise ConfigError(f"shift_aug must be >= 0 (metres), got {self.shift_aug}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ConfigError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
         if self.batch_size < 2:
             raise ConfigError(f"batch_size must be >= 2, got {self.batch_size}")
         if self.compile not in (True, False, "auto"):

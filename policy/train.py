@@ -248,7 +248,8 @@ def train_step(loss_mod: nn.Module, model: KoopmanFlowNet, ema: EMA, opt: torch.
         if device != "cpu":
             gen = torch.Generator(device=device).manual_seed(int(rng.integers(2**62)))
     teacher = ema.model if tc.teacher == "ema" else model  # online: the student itself, under no_grad in the loss
-    total, parts = loss_mod(teacher, obs, x1, tc, gen)
+    with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=tc.precision == "bf16"):
+        total, parts = loss_mod(teacher, obs, x1, tc, gen)
     with record_function("kf/backward"):
         opt.zero_grad(set_to_none=True)
         total.backward()

@@ -290,3 +290,20 @@ def test_a_kf_train_option_is_one_declaration():
                                    "--set", "train.seed=3", "--canary", "9"]))
     assert a.canary == 9 and a.data == ["a.zarr", "b.zarr"] and a.overrides == ["model.alpha=0.8", "train.seed=3"]
     assert build(TrainArgs, build_parser().parse_args(["--data", "a", "--out", "r"])).overrides == []
+
+
+def test_bf16_precision_runs_the_forward_in_bfloat16_and_keeps_float32_weights(data, tmp_path):
+    # the same seed and steps in fp32 and bf16: the losses differ by bfloat16's rounding (so autocast is
+    # on), stay within a few percent, and the checkpoint is float32 either way
+    hs = {}
+    for prec in ("fp32", "bf16"):
+        hs[prec] = train(data, "tiny", tmp_path / prec, steps=6, progress=False, obs_keys=["agent_pos"],
+                         overrides=["train.batch_size=16", "train.log_every=1", f"train.precision={prec}"])
+    a, b = ([r["loss"] for r in hs[p]["train"]] for p in ("fp32", "bf16"))
+    assert a != b and all(np.isfinite(b))
+    assert abs(b[0] - a[0]) < 0.05 * abs(a[0])
+    assert hs["bf16"]["run"]["train"]["precision"] == "bf16"
+    model, _ = load_checkpoint(tmp_path / "bf16")
+    assert all(q.dtype == torch.float32 for q in model.parameters())
+    with pytest.raises(Exception, match="precision must be 'fp32' or 'bf16'"):
+        train(data, "tiny", tmp_path / "bad", steps=1, progress=False, overrides=["train.precision=fp16"])
