@@ -7,7 +7,7 @@
 # (policy/train.py), so it compares across seeds. The ladder's budget is then the smallest at which
 # the seed spread is below the difference it has to resolve.
 #   experiments/budget_seeds.sh & experiments/budget_seeds.sh &   # two lanes, one thread each; cells are locked
-# Runs in runs/budget/, results in results/budget/<experiment>-seed<S>-steps<N>.json; resumable.
+# Runs in runs/budget/, results in results/budget/<task>-<experiment>-seed<S>-steps<N>.json; resumable.
 set -euo pipefail
 TASKS=${TASKS:-"metaworld-plate-slide metaworld-lever-pull"}
 METHODS=${METHODS:-"koopmanflow cfm"}

@@ -5,7 +5,7 @@
 # counts: 100 for dexart, 10 otherwise, from seed 1000; held-out ones from seed 5000 measure the fit),
 # the run's last checkpoint is evaluated by kf-eval on 50 episodes from seed 100000 (dexart: seen and
 # unseen instances). Runs in runs/<GROUP>/<cell>, results in results/<GROUP>/<cell>[-seen|-unseen].json, the cell
-# being EXPERIMENT-seedSEED[-stepsSTEPS].
+# being [TASK-]EXPERIMENT-seedSEED[-stepsSTEPS] (TASK where the experiment's name does not hold it).
 # Resumable: a finished stage is skipped, a cut training run continues; two lanes may run at once
 # (cells are locked), each with one training thread.
 #   GROUP=h16 CELLS="h16-dexart-bucket-koopmanflow@dexart-bucket@0 h16-metaworld-hammer-cfm@metaworld-hammer@0" experiments/cells.sh
@@ -40,6 +40,7 @@ collect() {  # collect TASK: its demonstrations and held-out ones, once (a lock 
 for cell in $CELLS; do
   IFS=@ read -r exp task seed steps <<< "$cell"
   name=$exp-seed$seed stepflag=()
+  case "$exp" in *"${task#metaworld-}"*) ;; *) name=$task-$name ;; esac  # a generic recipe: the task in the name
   if [ -n "$steps" ]; then name=$name-steps$steps stepflag=(--steps "$steps"); fi
   run=runs/$GROUP/$name
   collect "$task"

@@ -290,15 +290,15 @@ BUDGET_METHODS = (("koopmanflow", "KoopmanFlow"), ("cfm", "cfm"))
 
 def budget(results: Path) -> dict | None:
     """The budget-and-seeds table (experiments/budget_seeds.sh): per task, method and budget the cells of
-    every training seed from ``results/budget/ladder-metaworld-<method>-seed<S>-steps<N>.json`` (the task
-    from each file's env), their mean, the spread between seeds (max - min) and their standard deviation."""
+    every training seed from ``results/budget/<task>-ladder-metaworld-<method>-seed<S>-steps<N>.json`` (the
+    task from each file's env), their mean, the spread between seeds (max - min) and their standard deviation."""
     d = results / "budget"
     if not d.is_dir():
         return None
     out: dict = {}
     for key, label in BUDGET_METHODS:
-        for f in sorted(d.glob(f"ladder-metaworld-{key}-seed*-steps*.json")):
-            seed, steps = f.stem.removeprefix(f"ladder-metaworld-{key}-seed").split("-steps")
+        for f in sorted(d.glob(f"*ladder-metaworld-{key}-seed*-steps*.json")):
+            seed, steps = f.stem.split(f"ladder-metaworld-{key}-seed", 1)[1].split("-steps")
             task = json.loads(f.read_text()).get("env", "?")
             row = out.setdefault(task, {}).setdefault(label, {}).setdefault(int(steps), {"seeds": {}})
             row["seeds"][int(seed)] = _cell(f)

@@ -220,7 +220,7 @@ def test_the_budget_table_gives_each_budget_its_seeds_mean_and_spread(tmp_path):
     d = res / "budget"
     for seed, (a, b) in enumerate([(40, 30), (10, 35), (25, 33)]):  # seed spread 30 points at 1500, 5 at 4000
         for steps, n in ((1500, a), (4000, b)):
-            f = d / f"ladder-metaworld-koopmanflow-seed{seed}-steps{steps}.json"
+            f = d / f"metaworld-lever-pull-ladder-metaworld-koopmanflow-seed{seed}-steps{steps}.json"
             _result(f, n)
             cell = json.loads(f.read_text())
             cell["env"] = "metaworld-lever-pull"
