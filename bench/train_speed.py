@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from koopmanflow.policy.checkpoint import code_revision
 from koopmanflow.policy.config import get_preset
 from koopmanflow.policy.dataset import ReplayBuffer, SequenceSampler
 from koopmanflow.policy.ema import EMA
@@ -143,13 +144,6 @@ def bench_shape(name: str, config: str, steps: int, rounds: int) -> dict:
     return res
 
 
-def _commit() -> str:
-    import subprocess
-    r = subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), "rev-parse", "--short", "HEAD"],
-                       capture_output=True, text=True)
-    return r.stdout.strip() or "unknown"
-
-
 def quality(data: str, config: str, steps: int, overrides: list[str]) -> dict:
     out = {"data": data, "config": config, "steps": steps, "overrides": overrides}
     with tempfile.TemporaryDirectory() as tmp:
@@ -189,7 +183,7 @@ def main() -> int:
     res = {"bench": "train_speed", "command": " ".join(["python", *sys.argv]), "config": a.config,
            "threads": a.threads, "torch": torch.__version__, "machine": platform.machine(),
            "cpus": os.cpu_count(), "load_avg_before": os.getloadavg()[0], "date": time.strftime("%Y-%m-%d %H:%M"),
-           "commit": _commit(),
+           "commit": code_revision(),
            "shapes": {}}
     for s in a.shapes:
         res["shapes"][s] = bench_shape(s, a.config, a.steps, a.rounds)

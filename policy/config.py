@@ -221,7 +221,7 @@ class TrainConfig:
     under torch.autocast to bfloat16 (matrix products in bfloat16, reductions and losses in float32);
     weights, gradients, the optimiser, the EMA, validation and checkpoints stay float32, and the DMD's
     small solves stay float64 (policy/dmd.py). For CPUs with AVX512-BF16 or AMX and for CUDA; on this
-    project's 2-core EPYC the compiled `small` step ran 1.9x faster (results/bench/train.json)."""
+    project's 2-core EPYC the compiled `small` step ran 1.56x faster (results/bench/train_bf16.json)."""
 
     def validate(self) -> "TrainConfig":
         if not 0.0 <= self.r_ct < 1.0:
