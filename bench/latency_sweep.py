@@ -10,6 +10,8 @@ Cells, each kf-eval's own run (koopmanflow/evaluate.py) on 50 episodes from seed
   at t + d while the old one runs): every task x d x strategy;
 - wall clock (``--realtime`` at ``--control-hz``) against a kf-serve with ``--inject-delay-ms MS``
   (a test aid that slows every inference by MS): every task x MS x strategy.
+A cell is keyed ``task|T<horizon>|mode|delay|strategy``, the horizon read from the checkpoint, so
+one task may be swept at T = 4 and T = 16 in one file.
 ``rtc`` runs the task's ``--rtc-ckpt`` (a policy trained with ``model.rtc_max_delay``), the others
 its ``--ckpt``; a task without an RTC checkpoint gets no rtc cells. Each cell records success, mean
 time to success, holds, the seam ratio (mean |delta a| at seams over inside chunks) and the largest
@@ -71,6 +73,24 @@ def _serve(ckpt: str, delay_ms: float):
     return proc, ep
 
 
+def _horizon(ckpt: str) -> int:
+    from policy.checkpoint import read_config
+
+    return int(read_config(ckpt)["horizon"])
+
+
+def _migrate(res: dict) -> None:
+    """Cells from before the horizon was in the key (task|mode|delay|strategy): read it from their
+    checkpoint and re-key them."""
+    for key in [k for k in res["cells"] if k.count("|") == 3]:
+        c = res["cells"].pop(key)
+        c.setdefault("horizon", _horizon(c["ckpt"]))
+        task, rest = key.split("|", 1)
+        res["cells"][f"{task}|T{c['horizon']}|{rest}"] = c
+    for stale in ("ckpts", "rtc_ckpts", "command"):  # the last command's alone; each cell has its ckpt and command
+        res.pop(stale, None)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", action="append", required=True, metavar="TASK=CKPT")
@@ -91,8 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     ckpts, rtc = _pairs(a.ckpt, "--ckpt"), _pairs(a.rtc_ckpt, "--rtc-ckpt")
     out = Path(a.out)
     res = json.loads(out.read_text()) if out.exists() else {"cells": {}}
-    res.update(command=" ".join(["python", "bench/latency_sweep.py", *(argv if argv is not None else sys.argv[1:])]),
-               ckpts=ckpts, rtc_ckpts=rtc, episodes=a.episodes)
+    _migrate(res)
+    command = " ".join(["python", "bench/latency_sweep.py", *(argv if argv is not None else sys.argv[1:])])
+    res["commands"] = [*res.get("commands", []), command]  # every invocation that added cells; each cell has its ckpt
+    res["episodes"] = a.episodes
 
     def save() -> None:
         tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
@@ -106,10 +128,11 @@ def main(argv: list[str] | None = None) -> int:
                 if s == "rtc" and task not in rtc:
                     continue
                 path = rtc[task] if s == "rtc" else ck
+                T = _horizon(path)
                 for d in a.delays:
-                    yield f"{task}|steps|{d}|{s}", task, path, s, {"delay_steps": d}
+                    yield f"{task}|T{T}|steps|{d}|{s}", task, path, s, {"horizon": T, "delay_steps": d}
                 for ms in a.wallclock_ms:
-                    yield f"{task}|wallclock|{ms:g}|{s}", task, path, s, {"wallclock_ms": ms}
+                    yield f"{task}|T{T}|wallclock|{ms:g}|{s}", task, path, s, {"horizon": T, "wallclock_ms": ms}
 
     for key, task, path, strategy, how in plan():
         if key in res["cells"]:
@@ -126,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                              control_hz=a.control_hz, workers=1, connect=[ep], progress=False)
             finally:
                 stop(proc, sig=signal.SIGINT)
-        res["cells"][key] = {"task": task, "ckpt": path, "strategy": strategy, **how, **_cell_record(r)}
+        res["cells"][key] = {"task": task, "ckpt": path, "strategy": strategy, **how, **_cell_record(r),
+                             "command": command}
         save()
         print(f"{key}: {r['successes']}/{r['episodes']} ({time.time() - t0:.0f} s)", flush=True)
     if a.png:
@@ -139,13 +163,13 @@ def markdown(res: dict) -> str:
     """One table per task and timing mode: a row per strategy, a column per delay (steps, or injected
     ms), each cell success % with the seam ratio in brackets."""
     out = []
-    for task in sorted({c["task"] for c in res["cells"].values()}):
+    for task, T in sorted({(c["task"], c["horizon"]) for c in res["cells"].values()}):
         for mode, key, unit in (("steps", "delay_steps", "d = {:g}"), ("wallclock", "wallclock_ms", "{:g} ms")):
-            cells = [c for c in res["cells"].values() if c["task"] == task and key in c]
+            cells = [c for c in res["cells"].values() if (c["task"], c["horizon"]) == (task, T) and key in c]
             if not cells:
                 continue
             cols = sorted({c[key] for c in cells})
-            out += [f"{task}, {'--delay-steps' if mode == 'steps' else '--realtime, --inject-delay-ms'}:", "",
+            out += [f"{task}, T = {T}, {'--delay-steps' if mode == 'steps' else '--realtime, --inject-delay-ms'}:", "",
                     "| strategy | " + " | ".join(unit.format(v) for v in cols) + " |", "| --- |" + " --- |" * len(cols)]
             for st in sorted({c["strategy"] for c in cells}):
                 by = {c[key]: c for c in cells if c["strategy"] == st}
@@ -161,14 +185,14 @@ def plot(res: dict, png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = sorted({c["task"] for c in res["cells"].values()})
+    tasks = sorted({(c["task"], c["horizon"]) for c in res["cells"].values() if "delay_steps" in c})
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        cells = [c for c in res["cells"].values() if c["task"] == task and "delay_steps" in c]
+    for ax, (task, T) in zip(axes[0], tasks):
+        cells = [c for c in res["cells"].values() if (c["task"], c["horizon"]) == (task, T) and "delay_steps" in c]
         for s in sorted({c["strategy"] for c in cells}):
             pts = sorted((c["delay_steps"], 100 * c["success_rate"]) for c in cells if c["strategy"] == s)
             ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=s)
-        ax.set_title(task, fontsize=9)
+        ax.set_title(f"{task}, T = {T}", fontsize=9)
         ax.set_xlabel("delay d (steps)")
         ax.set_ylabel("success % (50 episodes)")
         ax.set_ylim(0, 105)

@@ -25,6 +25,11 @@ Joins (``blend``), on the steps both the queue and a new chunk cover:
   0.3 new): LeRobot's aggregate functions of async inference, folded chunk after chunk;
 - ``temporal_ensemble``: ACT's temporal ensembling, every chunk's prediction for the step averaged
   with weights exp(-m i), i = 0 the oldest, m = 0.01;
+- ``crossfade`` (ours): a linear ramp from the queued actions to the new chunk across the n steps
+  both cover, the new chunk's weight (i + 1) / (n + 1) on the i-th of them, then the new chunk alone.
+  A fixed mix (the aggregates) jumps by its new weight times the gap between the chunks at the
+  first shared step; the ramp spreads that gap over the overlap, 1 / (n + 1) of it a step. It needs
+  an overlap: T - n_action_steps - d > 0 steps (none at T = 4 with 3 executed and d >= 1);
 - ``rtc``: real-time chunking for a policy trained for it (``model.rtc_max_delay``, training-time RTC):
   every request carries the committed prefix, the queued actions for the lead's steps, which the
   policy continues; the new chunk then replaces the queue from its first usable step. A policy that
@@ -57,7 +62,8 @@ from .chunk import Chunk, ChunkSource
 
 log = logging.getLogger("koopmanflow.client")
 
-BLENDS: tuple[str, ...] = ("replace", "weighted_average", "average", "conservative", "temporal_ensemble", "rtc")
+BLENDS: tuple[str, ...] = ("replace", "weighted_average", "average", "conservative", "temporal_ensemble", "crossfade",
+                           "rtc")
 AGGREGATE_WEIGHTS = {"weighted_average": (0.3, 0.7), "average": (0.5, 0.5), "conservative": (0.7, 0.3)}
 """(weight of the queued action, weight of the new chunk's) for LeRobot's aggregate functions."""
 TEMPORAL_ENSEMBLE_M = 0.01
@@ -269,6 +275,9 @@ class ChunkExecutor:
             if e.shape == (self.horizon,) and np.isfinite(e).all():
                 energies[:, j] = e
         a = np.concatenate([a, energies], axis=1)  # (T, A + 2): a join mixes the energies as it mixes the actions
+        shared = 0  # crossfade: the steps from start on that the queue covers too (contiguous)
+        while start + shared < end and start + shared in self._queue:
+            shared += 1
         for s in range(start, end):
             new = a[s - req.asked]
             old = self._queue.get(s)
@@ -280,6 +289,9 @@ class ChunkExecutor:
                 self._queue[s] = (tot / wsum).astype(np.float32)
             elif old is None or self.blend in ("replace", "rtc"):
                 self._queue[s] = new
+            elif self.blend == "crossfade":
+                w = (s - start + 1) / (shared + 1) if s - start < shared else 1.0
+                self._queue[s] = ((1.0 - w) * old + w * new).astype(np.float32)
             else:
                 w_old, w_new = AGGREGATE_WEIGHTS[self.blend]
                 self._queue[s] = (w_old * old + w_new * new).astype(np.float32)
@@ -296,8 +308,9 @@ class ExecutionArgs:
     blend: str = arg("replace", choices=BLENDS,
                      help="how a new chunk joins the queued actions on the steps both cover: replace (default), "
                           "LeRobot's weighted_average (0.3 old / 0.7 new), average, conservative (0.7 / 0.3), "
-                          "ACT's temporal_ensemble (weights exp(-0.01 i)), or rtc (the request carries the committed "
-                          "actions, which a policy trained with model.rtc_max_delay continues)")
+                          "ACT's temporal_ensemble (weights exp(-0.01 i)), crossfade (a linear ramp from the queued "
+                          "actions to the new chunk across the steps both cover), or rtc (the request carries the "
+                          "committed actions, which a policy trained with model.rtc_max_delay continues)")
     realtime: bool = arg(False, help="the env steps at a fixed rate on this machine's clock whether or not a chunk "
                                      "has arrived (the arm keeps moving while the server thinks); requests leave "
                                      "early by the measured delay")

@@ -40,7 +40,7 @@ collect() {  # collect TASK: its demonstrations and held-out ones, once (a lock 
 for cell in $CELLS; do
   IFS=@ read -r exp task seed steps <<< "$cell"
   name=$exp-seed$seed stepflag=()
-  case "$exp" in *"${task#metaworld-}"*) ;; *) name=$task-$name ;; esac  # a generic recipe: the task in the name
+  case "$exp" in *"${task#*-}"*) ;; *) name=$task-$name ;; esac  # a generic recipe: the task in the name
   if [ -n "$steps" ]; then name=$name-steps$steps stepflag=(--steps "$steps"); fi
   run=runs/$GROUP/$name
   collect "$task"

@@ -228,6 +228,27 @@ def test_joins_on_the_overlap_by_hand(blend, mix):
     assert src.asked == [0, 4]
 
 
+def test_crossfade_ramps_from_the_queue_to_the_new_chunk_across_the_overlap():
+    # chunk 0 covers 0..7, chunk 1 (asked at 4, 100 + index) 4..11: 4 shared steps, new weights 1/5 .. 4/5
+    src = SeqSource(plan=[0, 4])
+    ex = ChunkExecutor(src, None, None, blend="crossfade")
+    acts = [float(ex.act(OBS, t)[0][0]) for t in range(8)]
+    ramp = [(1 - w) * s + w * (100 + s - 4) for s, w in zip((4, 5, 6, 7), (0.2, 0.4, 0.6, 0.8))]
+    assert acts == pytest.approx([0, 1, 2, 3, *ramp], rel=1e-6)
+    # the largest step-to-step jump is a fifth of the gap between the chunks (replace jumps by all of it)
+    assert max(abs(b - a) for a, b in zip(acts, acts[1:])) == pytest.approx(1 + 0.2 * 96, rel=1e-6)
+
+
+def test_crossfade_under_a_delay_ramps_over_the_steps_both_chunks_cover():
+    # d = 2: chunk 0 runs 0..3 and chunk 1, asked at 2 (100 + index), is usable from 4; both cover 4..7
+    src = SeqSource(plan=[0, 2, 6])
+    ex = ChunkExecutor(src, None, None, blend="crossfade", delay_steps=2)
+    acts = [float(ex.act(OBS, t)[0][0]) for t in range(8)]
+    assert src.asked[:2] == [0, 2]
+    ramp = [(1 - w) * s + w * (100 + s - 2) for s, w in zip((4, 5, 6, 7), (0.2, 0.4, 0.6, 0.8))]
+    assert acts == pytest.approx([0, 1, 2, 3, *ramp], rel=1e-6)
+
+
 def test_temporal_ensembling_folds_three_predictions():
     src = SeqSource(plan=[0, 2, 4, 6])
     ex = ChunkExecutor(src, None, None, n_action_steps=2, blend="temporal_ensemble")
