@@ -74,7 +74,7 @@ def _serve(ckpt: str, delay_ms: float):
 
 
 def _horizon(ckpt: str) -> int:
-    from policy.checkpoint import read_config
+    from koopmanflow.policy.checkpoint import read_config
 
     return int(read_config(ckpt)["horizon"])
 
