@@ -31,11 +31,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-
-
-def _commit() -> str:
-    r = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    return r.stdout.strip() or "unknown"
+from koopmanflow.policy.checkpoint import code_revision  # noqa: E402
 
 
 def _stage(name: str, cmd: list[str], env: dict) -> float:
@@ -94,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="results/bench/time_to_policy.json")
     a = ap.parse_args(argv)
     res = {"command": " ".join(["python", "bench/time_to_policy.py", *(argv if argv is not None else sys.argv[1:])]),
-           "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(),
+           "commit": code_revision(), "date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(),
            "task": a.task, "experiment": a.experiment, "steps": a.steps, "demos": a.demos, "episodes": a.episodes,
            "workers": a.workers, "train_threads": a.train_threads, "passes": []}
     with tempfile.TemporaryDirectory(prefix="kf-ttp-") as tmp:

@@ -29,13 +29,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
+from koopmanflow.policy.checkpoint import code_revision  # noqa: E402
 from koopmanflow.procs import stop  # noqa: E402
 from koopmanflow.protocol.transport import free_port  # noqa: E402
-
-
-def _commit() -> str:
-    r = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    return r.stdout.strip() or "unknown"
 
 
 def one_lease(lease_ms: int, gaps: list[float], reps: int, tmp: Path) -> dict:
@@ -98,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="results/reliability/keepalive.json")
     a = ap.parse_args(argv)
     res = {"command": " ".join(["python", "-m", "tests.reliability.keepalive", *(argv if argv is not None else sys.argv[1:])]),
-           "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_before": os.getloadavg()[0],
+           "commit": code_revision(), "date": time.strftime("%Y-%m-%d %H:%M"), "load_avg_before": os.getloadavg()[0],
            "link": "TCP loopback", "runs": []}
     with tempfile.TemporaryDirectory() as tmp:
         for lease in a.leases:
