@@ -24,6 +24,8 @@ import statistics
 import sys
 from pathlib import Path
 
+from koopmanflow.telemetry.analysis import FORMS, pool_stats
+
 METHODS = (("koopmanflow", "KoopmanFlow (w/o L_decoupled)", 1), ("koopmanflow-dec05", "KoopmanFlow + L_decoupled (lambda_dec 0.5)", 1),
            ("cfm", "cfm", 1), ("fm", "fm", 10))
 METAWORLD = ("drawer-open", "door-open", "button-press-topdown", "plate-slide", "window-open", "lever-pull")
@@ -59,10 +61,14 @@ def _cell(path: Path) -> dict | None:
     ck = d.get("checkpoint") or {}
     tr = ck.get("training") or {}
     an = d.get("analysis") or {}
+    per = [e["analysis"] for e in d.get("per_episode") or [] if e.get("analysis")]
+    if per:  # the secondary forms (within an episode, frame-to-frame change) from the episodes' sums
+        an = {**pool_stats(per), **an}
     return {"file": str(path), "successes": int(d["successes"]), "episodes": n, "success_pct": round(100 * d["success_rate"], 1),
             "nfe": d.get("nfe"), "steps": tr.get("steps"), "val_mse_nfe1": tr.get("val_mse_nfe1"),
             "seed": tr.get("seed"), "mask": mask_text(ck), "corr_v_var": an.get("corr_v_var"),
-            "corr_naive_highpass": an.get("corr_naive_highpass")}
+            "corr_naive_highpass": an.get("corr_naive_highpass"),
+            **{f"corr_{b}_{f}": an.get(f"corr_{b}_{f}") for b in ("v_var", "naive_highpass") for f in FORMS}}
 
 
 def mask_text(ck: dict) -> str | None:
@@ -206,6 +212,12 @@ def bucket_claim(results: Path) -> dict | None:
     return out
 
 
+def _corrs(cell: dict) -> str:
+    """v_var's and the naive high-pass's event correlations, pooled and within episodes: table cells."""
+    keys = ("corr_v_var", "corr_naive_highpass", "corr_v_var_within", "corr_naive_highpass_within")
+    return " | ".join("-" if cell.get(k) is None else f"{cell[k]:.3f}" for k in keys)
+
+
 def markdown_claim(bc: dict) -> str:
     cols = [f"seed{s} {i}" for s in (0, 1, 2) for i in ("seen", "unseen")]
     lines = ["| method | " + " | ".join(cols) + " | pooled | frozen mask (seed 0) |", "| --- |" + " --- |" * (len(cols) + 2)]
@@ -217,11 +229,11 @@ def markdown_claim(bc: dict) -> str:
             for c in cols if c in row["cells"] and row["cells"][c].get("corr_naive_highpass") is not None]
     if corr:
         lines += ["", "v_var's correlation with the env's events against the naive high-pass's (kf-eval's analysis; "
-                      "the paper: 0.228 against 0.038):", "", "| method | cell | v_var | naive high-pass |",
-                  "| --- | --- | --- | --- |"]
+                      "the paper: 0.228 against 0.038; within: each episode centred on its mean):", "",
+                  "| method | cell | v_var | naive high-pass | v_var within | high-pass within |",
+                  "| --- | --- | --- | --- | --- | --- |"]
         for label, c, cell in corr:
-            v_var = "-" if cell["corr_v_var"] is None else f"{cell['corr_v_var']:.3f}"
-            lines.append(f"| {label} | {c} | {v_var} | {cell['corr_naive_highpass']:.3f} |")
+            lines.append(f"| {label} | {c} | {_corrs(cell)} |")
     v = bc.get("verdict")
     lines += ["", "Verdict: " + ("not yet (both methods need all six cells)" if v is None else
                                  f"gap {v['gap_points']:+.1f} points (SE {v['se_points']:.1f}): **{v['verdict']}** "
@@ -278,10 +290,10 @@ def markdown_h16(tab: dict) -> str:
     if corr:
         lines += ["", "v_var's event correlation against the naive high-pass's at T = 16 (the paper: 0.228 against "
                       "0.038; the goal: >= 0.2 and >= 2x the high-pass):", "",
-                  "| method | cell | v_var | naive high-pass |", "| --- | --- | --- | --- |"]
+                  "| method | cell | v_var | naive high-pass | v_var within | high-pass within |",
+                  "| --- | --- | --- | --- | --- | --- |"]
         for label, c, seed, v in corr:
-            v_var = "-" if v["corr_v_var"] is None else f"{v['corr_v_var']:.3f}"
-            lines.append(f"| {label} | {c}, seed {seed} | {v_var} | {v['corr_naive_highpass']:.3f} |")
+            lines.append(f"| {label} | {c}, seed {seed} | {_corrs(v)} |")
     return "\n".join(lines)
 
 

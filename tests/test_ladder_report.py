@@ -7,6 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from koopmanflow.telemetry.analysis import episode_stats
+
 ROOT = Path(__file__).resolve().parents[1]
 METAWORLD = ("drawer-open", "door-open", "button-press-topdown", "plate-slide", "window-open", "lever-pull")
 
@@ -204,6 +208,11 @@ def test_the_t16_table_gathers_variants_tasks_and_seeds(tmp_path):
     _masked(d / "h16-dexart-bucket-forecast-seed0-seen.json", 25)
     cell = json.loads((d / "h16-dexart-bucket-forecast-seed0-seen.json").read_text())
     cell["analysis"] = {"corr_v_var": 0.25, "corr_naive_highpass": 0.05}
+    # the within-episode form comes from the episodes' sums: v_var one step high at each episode's event
+    for i, ep in enumerate(cell["per_episode"][:2]):
+        e_var = np.ones(20)
+        e_var[5 + i] = 3.0
+        ep["analysis"] = episode_stats(np.ones(20), e_var, np.zeros((20, 2)), [5 + i], 0.8, window=0)
     (d / "h16-dexart-bucket-forecast-seed0-seen.json").write_text(json.dumps(cell))
     out, summary = report(res)
     t = summary["h16"]
@@ -212,7 +221,7 @@ def test_the_t16_table_gathers_variants_tasks_and_seeds(tmp_path):
     md = section(out, "T = 16, 8 executed (success %, seed 0 first; [frozen mask of the first seed, held-out MSE]):")
     assert "| KoopmanFlow, onestep | not run | not run | 80 / 60 (70) [kept 0,1 / var 2,3,4, MSE 0.001] | not run |" in md
     assert "| cfm | not run | not run | 40 [no HKFFN, MSE 0.001] | not run |" in md
-    assert "| KoopmanFlow, forecast | dexart-bucket seen, seed 0 | 0.250 | 0.050 |" in out
+    assert "| KoopmanFlow, forecast | dexart-bucket seen, seed 0 | 0.250 | 0.050 | 1.000 | - |" in out
 
 
 def test_the_budget_table_gives_each_budget_its_seeds_mean_and_spread(tmp_path):

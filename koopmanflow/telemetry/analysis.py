@@ -9,6 +9,12 @@ Definitions (ours; the paper gives none in closed form), per episode:
   executed actions (RFFT along the episode, the bins the policy's rule would keep dropped, ``alpha``
   of the Parseval energy, inverse RFFT, energy = sum of squares over action dimensions at each step).
 Steps of all episodes are pooled: ``episode_stats`` keeps the sums that pool exactly (``pool_stats``).
+
+Two more readings of the same correlation, reported beside it for v_var and the high-pass alike
+(``FORMS``), because the paper speaks of "frame-to-frame spikes" and a pooled r also counts how
+episodes differ in level:
+- ``within``: energy and indicator each minus its episode's mean (how v_var moves inside an episode);
+- ``change``: the energy's frame-to-frame change |E_t - E_(t-1)| (0 at an episode's first step).
 """
 
 from __future__ import annotations
@@ -72,6 +78,20 @@ def pearson(x: np.ndarray, y: np.ndarray) -> float | None:
 
 
 
+FORMS: tuple[str, ...] = ("within", "change")
+"""The secondary forms of the event correlation (module docstring); ``corr_v_var_<form>``."""
+
+
+def form_series(x: np.ndarray, y: np.ndarray, form: str) -> tuple[np.ndarray, np.ndarray]:
+    """One episode's (energy, indicator) in a secondary form (``FORMS``)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if form == "within":
+        return x - x.mean(), y - y.mean()
+    if form == "change":
+        return np.abs(np.diff(x, prepend=x[:1])), y
+    raise ValueError(f"unknown form {form!r}; expected one of {FORMS}")
+
+
 def episode_stats(e_inv: np.ndarray, e_var: np.ndarray, actions: np.ndarray, event_steps, alpha: float,
                   window: int = 2, steps: np.ndarray | None = None) -> dict[str, float]:
     """The sums of one episode from which the pooled numbers follow exactly (``pool_stats``): for x in
@@ -87,11 +107,30 @@ def episode_stats(e_inv: np.ndarray, e_var: np.ndarray, actions: np.ndarray, eve
            "inv_off": float(e_inv[y == 0].sum()), "n_off": float((y == 0).sum())}
     for name, x in (("var", e_var), ("naive", naive)):
         out.update({f"sx_{name}": float(x.sum()), f"sxx_{name}": float((x * x).sum()), f"sxy_{name}": float((x * y).sum())})
+        fx, _ = form_series(x, y, "change")  # "within" follows from the sums above (_within)
+        out.update({f"sx_{name}_change": float(fx.sum()), f"sxx_{name}_change": float((fx * fx).sum()),
+                    f"sxy_{name}_change": float((fx * y).sum())})
+    return out
+
+
+def _within(s: dict) -> dict:
+    """One episode's sums with energy and indicator centred on their episode means, from its plain sums
+    (so kf-eval files written before the form existed give it too)."""
+    n, sy = s["n"], s["sy"]
+    out = {}
+    for name in ("var", "naive"):
+        sx = s[f"sx_{name}"]
+        out.update({f"sx_{name}_within": 0.0, f"sxx_{name}_within": s[f"sxx_{name}"] - sx * sx / n,
+                    f"sxy_{name}_within": s[f"sxy_{name}"] - sx * sy / n,
+                    f"sy_{name}_within": 0.0, f"syy_{name}_within": s["syy"] - sy * sy / n})
     return out
 
 
 def _pooled_r(t: dict, name: str) -> float | None:
-    n, sx, sxx, sxy, sy, syy = (t["n"], t[f"sx_{name}"], t[f"sxx_{name}"], t[f"sxy_{name}"], t["sy"], t["syy"])
+    if f"sx_{name}" not in t:  # a form that stats from before it was added lack
+        return None
+    n, sx, sxx, sxy = t["n"], t[f"sx_{name}"], t[f"sxx_{name}"], t[f"sxy_{name}"]
+    sy, syy = t.get(f"sy_{name}", t["sy"]), t.get(f"syy_{name}", t["syy"])
     vx, vy = n * sxx - sx * sx, n * syy - sy * sy
     if n < 2 or vx <= 1e-12 * max(1.0, n * sxx) or vy <= 0:
         return None  # a flat signal, or no events: no correlation
@@ -103,11 +142,14 @@ def pool_stats(stats: list[dict]) -> dict:
     high-pass with the events, v_inv's Event/Away ratio, and the counts behind them."""
     if not stats:
         return {"steps": 0, "events": 0, "event_steps": 0, "corr_v_var": None, "corr_naive_highpass": None,
-                "event_away_ratio_v_inv": None}
-    t = {k: sum(s[k] for s in stats) for k in stats[0]}
+                "event_away_ratio_v_inv": None, **{f"corr_{b}_{f}": None for b in ("v_var", "naive_highpass") for f in FORMS}}
+    stats = [{**s, **_within(s)} if s["n"] > 0 else s for s in stats]
+    t = {k: sum(s[k] for s in stats) for k in set.intersection(*(set(s) for s in stats))}
     ratio = None
     if t["n_on"] and t["n_off"] and t["inv_off"] > 0:
         ratio = float((t["inv_on"] / t["n_on"]) / (t["inv_off"] / t["n_off"]))
     return {"steps": int(t["n"]), "events": int(t["events"]), "event_steps": int(t["n_on"]),
             "corr_v_var": _pooled_r(t, "var"), "corr_naive_highpass": _pooled_r(t, "naive"),
-            "event_away_ratio_v_inv": ratio}
+            "event_away_ratio_v_inv": ratio,
+            **{f"corr_{b}_{f}": _pooled_r(t, f"{n}_{f}") for b, n in (("v_var", "var"), ("naive_highpass", "naive"))
+               for f in FORMS}}

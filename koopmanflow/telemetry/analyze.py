@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from koopmanflow.telemetry.analysis import (DEFAULT_ALPHA, energy_mask, event_indicator, naive_highpass_energy,  # noqa: F401
-                                  pearson)
+from koopmanflow.telemetry.analysis import (DEFAULT_ALPHA, FORMS, energy_mask, event_indicator,  # noqa: F401
+                                            form_series, naive_highpass_energy, pearson)
 _SKIP_COLUMNS = ("rerun.controls.RowId", "log_time", "log_tick", "step")
 
 
@@ -177,7 +177,8 @@ def episodes_of(rec_id: str, rec: Recording, alpha: float, window: int = 2) -> l
 def _numbers(eps: list[Episode]) -> dict:
     if not eps:
         return {"steps": 0, "episodes": 0, "events": 0, "event_steps": 0, "event_away_ratio_v_inv": None,
-                "corr_v_var": None, "corr_naive_highpass": None}
+                "corr_v_var": None, "corr_naive_highpass": None,
+                **{f"corr_{b}_{f}": None for b in ("v_var", "naive_highpass") for f in FORMS}}
     ind = np.concatenate([e.indicator for e in eps])
     inv = np.concatenate([e.e_inv for e in eps])
     on, off = ind > 0, ind == 0
@@ -186,6 +187,9 @@ def _numbers(eps: list[Episode]) -> dict:
             "event_steps": int(on.sum()), "event_away_ratio_v_inv": ratio,
             "corr_v_var": pearson(np.concatenate([e.e_var for e in eps]), ind),
             "corr_naive_highpass": pearson(np.concatenate([e.e_naive for e in eps]), ind),
+            **{f"corr_{b}_{f}": pearson(*(np.concatenate(z) for z in zip(
+                *(form_series(getattr(e, attr), e.indicator, f) for e in eps))))
+               for b, attr in (("v_var", "e_var"), ("naive_highpass", "e_naive")) for f in FORMS},
             "mean_v_inv_event": float(inv[on].mean()) if on.any() else None,
             "mean_v_inv_away": float(inv[off].mean()) if off.any() else None}
 
@@ -217,7 +221,9 @@ def analyze(paths, *, alpha: float | None = None, window: int = 2) -> tuple[dict
                            "event_away_ratio_v_inv": "mean v_inv energy on event steps / elsewhere",
                            "corr_v_var": "Pearson r of v_var energy with the indicator",
                            "corr_naive_highpass": "Pearson r of the naive high-pass energy of the executed actions "
-                                                  "(RFFT per episode, alpha of the energy dropped) with the indicator"},
+                                                  "(RFFT per episode, alpha of the energy dropped) with the indicator",
+                           "corr_*_within": "the same with energy and indicator centred on each episode's mean",
+                           "corr_*_change": "the same for the energy's frame-to-frame change |E_t - E_(t-1)|"},
            **_numbers(all_eps), "recordings": per}
     if skipped:  # analysed what is whole; say what was left out and why
         res["skipped_recordings"] = skipped
@@ -301,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"kf-analyze: {res['steps']} steps, {res['episodes']} episode(s), {res['events']} event(s) in "
           f"{len(res['recordings'])} recording(s): Event/Away v_inv {_fmt(res['event_away_ratio_v_inv'])}x, "
-          f"corr v_var {_fmt(res['corr_v_var'])} vs naive high-pass {_fmt(res['corr_naive_highpass'])}")
+          f"corr v_var {_fmt(res['corr_v_var'])} vs naive high-pass {_fmt(res['corr_naive_highpass'])}"
+          + "".join(f"; {f} {_fmt(res[f'corr_v_var_{f}'])} vs {_fmt(res[f'corr_naive_highpass_{f}'])}" for f in FORMS))
     for rec_id in res.get("skipped_recordings", {}):
         print(f"kf-analyze: left out recording {rec_id}: only one side of it was given", file=sys.stderr)
     if a.json:
