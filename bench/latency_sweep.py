@@ -23,6 +23,7 @@ the tables (success %, the seam ratio in brackets) are printed at the end.
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import os
 import signal
@@ -113,14 +114,22 @@ def main(argv: list[str] | None = None) -> int:
     res = json.loads(out.read_text()) if out.exists() else {"cells": {}}
     _migrate(res)
     command = " ".join(["python", "bench/latency_sweep.py", *(argv if argv is not None else sys.argv[1:])])
-    res["commands"] = [*res.get("commands", []), command]  # every invocation that added cells; each cell has its ckpt
-    res["episodes"] = a.episodes
 
-    def save() -> None:
-        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    def save(key: str) -> None:
+        """Add this cell to the file as it is now (another sweep may be writing it too), under a lock."""
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps(res, indent=1) + "\n")
-        os.replace(tmp, out)
+        with open(out.with_name(f".{out.name}.lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            cur = json.loads(out.read_text()) if out.exists() else {"cells": {}}
+            _migrate(cur)
+            cur["cells"][key] = res["cells"][key]
+            if command not in cur.get("commands", []):
+                cur["commands"] = [*cur.get("commands", []), command]
+            cur["episodes"] = a.episodes
+            tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+            tmp.write_text(json.dumps(cur, indent=1) + "\n")
+            os.replace(tmp, out)
+            res.update(cur)
 
     def plan():
         for task, ck in ckpts.items():
@@ -135,8 +144,8 @@ def main(argv: list[str] | None = None) -> int:
                     yield f"{task}|T{T}|wallclock|{ms:g}|{s}", task, path, s, {"horizon": T, "wallclock_ms": ms}
 
     for key, task, path, strategy, how in plan():
-        if key in res["cells"]:
-            continue
+        if out.exists() and key in json.loads(out.read_text())["cells"] | res["cells"]:
+            continue  # done, here or by another sweep
         t0 = time.time()
         inst = "seen" if task.startswith("dexart-") else None
         if "delay_steps" in how:
@@ -151,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
                 stop(proc, sig=signal.SIGINT)
         res["cells"][key] = {"task": task, "ckpt": path, "strategy": strategy, **how, **_cell_record(r),
                              "command": command}
-        save()
+        save(key)
         print(f"{key}: {r['successes']}/{r['episodes']} ({time.time() - t0:.0f} s)", flush=True)
     if a.png:
         plot(res, Path(a.png))
