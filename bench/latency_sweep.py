@@ -9,7 +9,8 @@ Cells, each kf-eval's own run (koopmanflow/evaluate.py) on 50 episodes from seed
 - deterministic delays (``--delay-steps d``, the Kinetix protocol: the chunk asked at step t is usable
   at t + d while the old one runs): every task x d x strategy;
 - wall clock (``--realtime`` at ``--control-hz``) against a kf-serve with ``--inject-delay-ms MS``
-  (a test aid that slows every inference by MS): every task x MS x strategy.
+  (a test aid that slows every inference by MS): every task x MS x strategy, ``--workers`` clients
+  at once against the one server, each on its own clock (recorded in the cell).
 A cell is keyed ``task|T<horizon>|mode|delay|strategy``, the horizon read from the checkpoint, so
 one task may be swept at T = 4 and T = 16 in one file.
 ``rtc`` runs the task's ``--rtc-ckpt`` (a policy trained with ``model.rtc_max_delay``), the others
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", action="append", required=True, metavar="TASK=CKPT")
     ap.add_argument("--rtc-ckpt", action="append", default=[], metavar="TASK=CKPT")
-    ap.add_argument("--delays", type=int, nargs="+", default=[0, 1, 2, 3])
+    ap.add_argument("--delays", type=int, nargs="*", default=[0, 1, 2, 3])  # none: wall-clock cells only
     ap.add_argument("--strategies", nargs="+", default=["replace", "weighted_average", "temporal_ensemble", "rtc"])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--workers", type=int, default=2)
@@ -141,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
                 for d in a.delays:
                     yield f"{task}|T{T}|steps|{d}|{s}", task, path, s, {"horizon": T, "delay_steps": d}
                 for ms in a.wallclock_ms:
-                    yield f"{task}|T{T}|wallclock|{ms:g}|{s}", task, path, s, {"horizon": T, "wallclock_ms": ms}
+                    yield (f"{task}|T{T}|wallclock|{ms:g}|{s}", task, path, s,
+                           {"horizon": T, "wallclock_ms": ms, "workers": a.workers})
 
     for key, task, path, strategy, how in plan():
         if out.exists() and key in json.loads(out.read_text())["cells"] | res["cells"]:
@@ -155,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             proc, ep = _serve(path, how["wallclock_ms"])
             try:
                 r = evaluate(None, task, episodes=a.episodes, instances=inst, blend=strategy, realtime=True,
-                             control_hz=a.control_hz, workers=1, connect=[ep], progress=False)
+                             control_hz=a.control_hz, workers=a.workers, connect=[ep], progress=False)
             finally:
                 stop(proc, sig=signal.SIGINT)
         res["cells"][key] = {"task": task, "ckpt": path, "strategy": strategy, **how, **_cell_record(r),
