@@ -197,6 +197,11 @@ class TrainConfig:
     """std of Gaussian noise added to the normalised ``agent_pos`` of every training sample (ours; 0: none).
     Against a policy that continues its own past motion (read from the state history) instead of reading
     the scene: with the fine detail of the state blurred, the point cloud is what tells demos apart."""
+    rtc_prefix_noise: float = 0.0
+    """with ``model.rtc_max_delay``: std of Gaussian noise on the committed prefix the model is shown in
+    training (normalised action units; ours, 0: the demonstration's own actions). On a robot the
+    prefix is a chunk planned steps earlier, error included; a policy shown only true prefixes leaned
+    on them (experiments/README.md), as one shown an exact state history copied it."""
     shift_aug: float = 0.0
     """half-width [m] of a uniform random shift of the whole scene in x and y per training sample (ours;
     0: none): the point cloud, and the state and action dimensions that are positions in the world,
@@ -242,6 +247,8 @@ class TrainConfig:
             raise ConfigError(f"fm_t_dist must be 'uniform' or 'beta', got {self.fm_t_dist!r}")
         if self.state_noise < 0:
             raise ConfigError(f"state_noise must be >= 0, got {self.state_noise}")
+        if self.rtc_prefix_noise < 0:
+            raise ConfigError(f"rtc_prefix_noise must be >= 0, got {self.rtc_prefix_noise}")
         if self.shift_aug < 0:
             raise ConfigError(f"shift_aug must be >= 0 (metres), got {self.shift_aug}")
         if self.precision not in ("fp32", "bf16"):
@@ -424,6 +431,11 @@ def _experiments() -> dict[str, Experiment]:
     out.append(Experiment("bucket-rtc", "small", (*_DEXART, "train.num_threads=1", "model.rtc_max_delay=2"), 4000,
                           _DEXART_DATA.format(task="dexart-bucket"),
                           "dexart-bucket trained for real-time chunking (prefixes up to 2 of 4 steps): the latency sweep's rtc cells"))
+    out.append(Experiment("bucket-rtc-noise", "small", (*_DEXART, "train.num_threads=1", "model.rtc_max_delay=2",
+                                                        "train.rtc_prefix_noise=0.05"), 4000,
+                          _DEXART_DATA.format(task="dexart-bucket"),
+                          "bucket-rtc with noise on the prefix in training (std 0.05, about twice the policy's own "
+                          "one-step error): does RTC keep the lift when the prefix is not exact"))
     return {e.name: e for e in out}
 
 

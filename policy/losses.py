@@ -30,6 +30,7 @@ The EMA teacher (in v_target, L_decoupled and L_reg) sees dt = 0 by default (``t
 Training-time RTC (``model.rtc_max_delay`` = K > 0, arXiv 2512.05964): each sample's first d ~ U{0..K}
 steps hold the true actions at flow time 1 in every point the student and the teacher see, marked by
 the prefix mask, and every term is a mean over the other steps only; at K = 0 the loss is the one above.
+``train.rtc_prefix_noise`` = s > 0 shows the prefix as X_1 + s N(0, I) (ours), the targets unchanged.
 """
 
 from __future__ import annotations
@@ -152,15 +153,19 @@ def fused_loss(model: KoopmanFlowNet, teacher: KoopmanFlowNet, obs: dict[str, to
     x_t = interpolate(x0, x1, t)
     # training-time RTC (model.rtc_max_delay = K > 0): the first d ~ U{0..K} steps of every sample are the
     # committed prefix, given at flow time 1 (X_t = X_1 there) and marked for the model, with no loss on them
-    pm = w = pm_c = w_c = None
+    # (train.rtc_prefix_noise: the prefix shown is X_1 plus Gaussian noise, as a chunk planned earlier is)
+    pm = w = pm_c = w_c = shown = None
     if model.cfg.rtc_max_delay > 0:
         pm = rtc_prefix(B, x1.shape[1], model.cfg.rtc_max_delay, gen, dev)
         w = (~pm).to(x1.dtype).unsqueeze(-1)
         pm_c, w_c = pm[:n_ct], w[:n_ct]
-        x_t = torch.where(pm.unsqueeze(-1), x1, x_t)
+        shown = x1
+        if cfg.rtc_prefix_noise > 0:
+            shown = x1 + cfg.rtc_prefix_noise * torch.randn(x1.shape, generator=gen, device=dev)
+        x_t = torch.where(pm.unsqueeze(-1), shown, x_t)
 
-    def at_prefix(x: torch.Tensor) -> torch.Tensor:  # a CT-part point with the prefix held at X_1
-        return x if pm_c is None else torch.where(pm_c.unsqueeze(-1), x1[:n_ct], x)
+    def at_prefix(x: torch.Tensor) -> torch.Tensor:  # a CT-part point with the prefix held as shown
+        return x if pm_c is None else torch.where(pm_c.unsqueeze(-1), shown[:n_ct], x)
 
     want_recon = model.cfg.koopman_recon and model.has_hkffn
     with record_function("kf/encoders"):

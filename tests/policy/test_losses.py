@@ -268,6 +268,35 @@ def test_rtc_puts_no_loss_on_the_prefix_and_gives_it_at_flow_time_1(monkeypatch)
     assert len(seen) == 2  # the student, and the teacher's points in one batched call
 
 
+def test_rtc_prefix_noise_shows_one_noisy_prefix_to_student_and_teacher(monkeypatch):
+    import koopmanflow.policy.losses as L
+
+    p, model, teacher = _rtc_pair()
+    obs, x1 = _batch()
+    d = 2
+    monkeypatch.setattr(L, "rtc_prefix", lambda B, T, K, gen=None, device="cpu":
+                        (torch.arange(T) < d).unsqueeze(0).expand(B, T).clone())
+    seen = []
+    real = KoopmanFlowNet.velocity
+
+    def spy(self, x_t, *a, **kw):
+        seen.append(x_t.detach().clone())
+        return real(self, x_t, *a, **kw)
+
+    monkeypatch.setattr(KoopmanFlowNet, "velocity", spy)
+    cfg = dataclasses.replace(p.train, rtc_prefix_noise=0.1)
+    tot, _ = fused_loss(model, teacher, obs, x1, cfg, torch.Generator().manual_seed(5))
+    assert math.isfinite(tot.item())
+    student, te = seen[0][:, :d], seen[1][:, :d]
+    n_ct = split_batch(x1.shape[0], p.train.r_ct)
+    noise = student - x1[:, :d]
+    assert 0.05 < float(noise.std()) < 0.2  # X_1 + 0.1 N(0, I) on the prefix
+    # the teacher's points carry the very prefix the student saw (the CT part, k points)
+    assert torch.equal(te, student[:n_ct].repeat(te.shape[0] // n_ct, 1, 1))
+    with pytest.raises(ConfigError, match="rtc_prefix_noise must be >= 0"):
+        dataclasses.replace(p.train, rtc_prefix_noise=-1.0).validate()
+
+
 def test_rtc_samples_hold_the_prefix_and_a_model_without_rtc_ignores_it(tmp_path):
     import numpy as np
 
