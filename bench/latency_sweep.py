@@ -103,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--wallclock-ms", type=float, nargs="*", default=[])
     ap.add_argument("--control-hz", type=float, default=20.0)
+    ap.add_argument("--n-action-steps", type=int, default=None,
+                    help="execute N of each chunk (default: the checkpoint's); its cells are keyed '|nN'")
     ap.add_argument("--out", default="results/bench/latency_sweep.json")
     ap.add_argument("--png", default=None)
     a = ap.parse_args(argv)
@@ -139,11 +141,13 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 path = rtc[task] if s == "rtc" else ck
                 T = _horizon(path)
+                n = {} if a.n_action_steps is None else {"n_action_steps": a.n_action_steps}
+                tail = "" if a.n_action_steps is None else f"|n{a.n_action_steps}"
                 for d in a.delays:
-                    yield f"{task}|T{T}|steps|{d}|{s}", task, path, s, {"horizon": T, "delay_steps": d}
+                    yield f"{task}|T{T}|steps|{d}|{s}{tail}", task, path, s, {"horizon": T, "delay_steps": d, **n}
                 for ms in a.wallclock_ms:
-                    yield (f"{task}|T{T}|wallclock|{ms:g}|{s}", task, path, s,
-                           {"horizon": T, "wallclock_ms": ms, "workers": a.workers})
+                    yield (f"{task}|T{T}|wallclock|{ms:g}|{s}{tail}", task, path, s,
+                           {"horizon": T, "wallclock_ms": ms, "workers": a.workers, **n})
 
     for key, task, path, strategy, how in plan():
         if out.exists() and key in json.loads(out.read_text())["cells"] | res["cells"]:
@@ -152,12 +156,13 @@ def main(argv: list[str] | None = None) -> int:
         inst = "seen" if task.startswith("dexart-") else None
         if "delay_steps" in how:
             r = evaluate(path, task, episodes=a.episodes, instances=inst, delay_steps=how["delay_steps"],
-                         blend=strategy, workers=a.workers, progress=False)
+                         blend=strategy, workers=a.workers, progress=False, n_action_steps=a.n_action_steps)
         else:
             proc, ep = _serve(path, how["wallclock_ms"])
             try:
                 r = evaluate(None, task, episodes=a.episodes, instances=inst, blend=strategy, realtime=True,
-                             control_hz=a.control_hz, workers=a.workers, connect=[ep], progress=False)
+                             control_hz=a.control_hz, workers=a.workers, connect=[ep], progress=False,
+                             n_action_steps=a.n_action_steps)
             finally:
                 stop(proc, sig=signal.SIGINT)
         res["cells"][key] = {"task": task, "ckpt": path, "strategy": strategy, **how, **_cell_record(r),
@@ -168,6 +173,12 @@ def main(argv: list[str] | None = None) -> int:
         plot(res, Path(a.png))
     print(markdown(res))
     return 0
+
+
+def _label(cell: dict) -> str:
+    """A table row's name: the strategy, and the executed steps where the sweep set them."""
+    n = cell.get("n_action_steps")
+    return cell["strategy"] if n is None else f"{cell['strategy']}, {n} executed"
 
 
 def markdown(res: dict) -> str:
@@ -182,8 +193,8 @@ def markdown(res: dict) -> str:
             cols = sorted({c[key] for c in cells})
             out += [f"{task}, T = {T}, {'--delay-steps' if mode == 'steps' else '--realtime, --inject-delay-ms'}:", "",
                     "| strategy | " + " | ".join(unit.format(v) for v in cols) + " |", "| --- |" + " --- |" * len(cols)]
-            for st in sorted({c["strategy"] for c in cells}):
-                by = {c[key]: c for c in cells if c["strategy"] == st}
+            for st in sorted({_label(c) for c in cells}):
+                by = {c[key]: c for c in cells if _label(c) == st}
                 out.append(f"| {st} | " + " | ".join(
                     f"{100 * by[v]['success_rate']:g} ({by[v]['seam_ratio']:.2f})" if v in by else "" for v in cols) + " |")
             out.append("")
@@ -200,8 +211,8 @@ def plot(res: dict, png: Path) -> None:
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
     for ax, (task, T) in zip(axes[0], tasks):
         cells = [c for c in res["cells"].values() if (c["task"], c["horizon"]) == (task, T) and "delay_steps" in c]
-        for s in sorted({c["strategy"] for c in cells}):
-            pts = sorted((c["delay_steps"], 100 * c["success_rate"]) for c in cells if c["strategy"] == s)
+        for s in sorted({_label(c) for c in cells}):
+            pts = sorted((c["delay_steps"], 100 * c["success_rate"]) for c in cells if _label(c) == s)
             ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=s)
         ax.set_title(f"{task}, T = {T}", fontsize=9)
         ax.set_xlabel("delay d (steps)")

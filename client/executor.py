@@ -311,6 +311,10 @@ class ExecutionArgs:
                           "ACT's temporal_ensemble (weights exp(-0.01 i)), crossfade (a linear ramp from the queued "
                           "actions to the new chunk across the steps both cover), or rtc (the request carries the "
                           "committed actions, which a policy trained with model.rtc_max_delay continues)")
+    n_action_steps: int | None = arg(None, metavar="N",
+                                     help="execute N actions of each chunk before the next is used (default: the "
+                                          "checkpoint's); under a delay d, N <= T - 1 - d leaves steps that two "
+                                          "chunks share, for a --blend to join")
     realtime: bool = arg(False, help="the env steps at a fixed rate on this machine's clock whether or not a chunk "
                                      "has arrived (the arm keeps moving while the server thinks); requests leave "
                                      "early by the measured delay")

@@ -48,7 +48,8 @@ class _TimelineSource:
 class PolicyEnv(gymnasium.Wrapper):
     def __init__(self, env: gymnasium.Env, source: ChunkSource, *, prefetch: int = 0, timeout: float = 1.0,
                  nfe: int | None = None, recording: str | None = None, safe_action: np.ndarray | None = None,
-                 telemetry=None, delay_steps: int = 0, blend: str = "replace", realtime: bool = False):
+                 telemetry=None, delay_steps: int = 0, blend: str = "replace", realtime: bool = False,
+                 n_action_steps: int | None = None):
         super().__init__(env)
         meta = source.metadata
         check_env_spec(env.observation_space, env.action_space, meta)
@@ -63,7 +64,7 @@ class PolicyEnv(gymnasium.Wrapper):
         asked = _TimelineSource(source, self._offsets) if recording else source
         self.executor = ChunkExecutor(asked, low, high, prefetch=prefetch, timeout=timeout, nfe=nfe,
                                       recording=recording, safe_action=safe_action, delay_steps=delay_steps,
-                                      blend=blend, realtime=realtime)
+                                      blend=blend, realtime=realtime, n_action_steps=n_action_steps)
         self.stack = ObsStack(meta)
         self.session_id = uuid.uuid4().hex[:8]
         self.episode_index = -1

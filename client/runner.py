@@ -217,11 +217,13 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
                  video_dir: str | Path | None = None, env_id: str = "", progress: bool = False,
                  recording: str | None = None, telemetry=None, delay_steps: int = 0,
                  blend: str = "replace", realtime: bool = False, control_hz: float | None = None,
-                 analysis_alpha: float | None = None, seeds: list[int] | None = None) -> RunSummary:
+                 analysis_alpha: float | None = None, seeds: list[int] | None = None,
+                 n_action_steps: int | None = None) -> RunSummary:
     """Run ``episodes`` episodes (seeds seed, seed+1, ...) and summarise them.
 
     telemetry: an optional ClientTelemetry (koopmanflow/telemetry/client.py) that logs every step to Rerun.
-    delay_steps, blend: the executor's (client/executor.py).
+    delay_steps, blend, n_action_steps: the executor's (client/executor.py; n_action_steps None: the
+    checkpoint's).
     realtime: the env steps at a fixed rate on the client's clock (``control_hz``, default the env's own
     dt) whether or not a chunk has arrived; each request leaves early enough for the measured delay
     (``delay_lead``), and a late chunk is aligned by step index. The first chunk of an episode is
@@ -239,7 +241,8 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
     period = control_period(env, control_hz) if realtime else None
     penv = env if isinstance(env, PolicyEnv) else PolicyEnv(env, source, prefetch=prefetch, timeout=timeout, nfe=nfe,
                                                             recording=recording, telemetry=telemetry,
-                                                            delay_steps=delay_steps, blend=blend, realtime=realtime)
+                                                            delay_steps=delay_steps, blend=blend, realtime=realtime,
+                                                            n_action_steps=n_action_steps)
     cap = max_steps or 100_000  # envs truncate themselves at their horizon; this is only a safety net
     ex = penv.executor
     space = penv.action_space

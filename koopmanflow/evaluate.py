@@ -189,7 +189,8 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
              threads: int = 1, max_steps: int | None = None, progress: bool = True, delay_steps: int = 0,
              blend: str = "replace", realtime: bool = False, control_hz: float | None = None, workers: int = 1,
              connect: list[str] | None = None, key: str | None = None, mode: str = "peer",
-             seed_list: list[int] | None = None, part: str | None = None) -> dict[str, Any]:
+             seed_list: list[int] | None = None, part: str | None = None,
+             n_action_steps: int | None = None) -> dict[str, Any]:
     """Run the episodes and return the result record (what ``--json`` writes).
 
     workers > 1: the episodes run in that many processes, each with its own env and its own copy of the
@@ -225,6 +226,7 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
             alpha = None
     run_kw = dict(nfe=nfe, env_id=env_id, max_steps=max_steps, timeout=5.0 if remote else 60.0,
                   delay_steps=delay_steps, blend=blend, realtime=realtime, control_hz=control_hz,
+                  n_action_steps=n_action_steps,
                   analysis_alpha=float(alpha) if alpha is not None else DEFAULT_ALPHA)
     t0 = time.perf_counter()
     try:
@@ -256,7 +258,7 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
             if where.get("key"):
                 argv += ["--key", where["key"]]
             for flag, val in (("--nfe", nfe), ("--instances", instances), ("--max-steps", max_steps),
-                              ("--control-hz", control_hz)):
+                              ("--control-hz", control_hz), ("--n-action-steps", n_action_steps)):
                 if val is not None:
                     argv += [flag, str(val)]
             if realtime:
@@ -297,7 +299,7 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
         "failures": summary.failures, "wall_s": round(time.perf_counter() - t0, 2),
         "execution": {"timing": "realtime" if realtime else "delay-steps" if delay_steps else "frozen",
                       "delay_steps": delay_steps, "realtime": summary.realtime,
-                      "blend": blend, "n_action_steps": md.n_action_steps, "seam_ratio": summary.seam_ratio,
+                      "blend": blend, "n_action_steps": int(n_action_steps or md.n_action_steps), "seam_ratio": summary.seam_ratio,
                       "max_jump": summary.max_jump, "mean_time_to_success": summary.mean_time_to_success,
                       "late_steps": summary.late_steps, "dropped_steps": summary.dropped_steps},
         "analysis": {**(summary.analysis or {}), "alpha": run_kw["analysis_alpha"], "window": 2,

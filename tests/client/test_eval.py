@@ -71,6 +71,21 @@ def test_a_delay_and_a_join_are_recorded_and_change_the_episode(procs, tiny_ckpt
     assert rc == 2 and "delay_steps 4 must be in [0, horizon=4)" in out
 
 
+def test_n_action_steps_sets_how_much_of_each_chunk_runs(procs, tiny_ckpt, tmp_path):
+    ck = tiny_ckpt(ENV_ID)
+    common = ["--ckpt", ck, "--env", ENV_ID, "--episodes", 1, "--max-steps", 24, "--seed", 3]
+    rc, out = _run(procs, *common, "--json", tmp_path / "n3.json")
+    assert rc == 0, out
+    rc, out = _run(procs, *common, "--json", tmp_path / "n1.json", "--n-action-steps", 1)
+    assert rc == 0, out
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("n3.json", "n1.json"))
+    assert a["execution"]["n_action_steps"] == 3 and b["execution"]["n_action_steps"] == 1
+    # a new chunk every step against one every three: three times the seams
+    assert b["per_episode"][0]["seams"] >= 2.5 * a["per_episode"][0]["seams"] > 0
+    rc, out = _run(procs, *common, "--n-action-steps", 5)
+    assert rc == 2 and "n_action_steps 5 must be in [1, horizon=4]" in out
+
+
 def test_workers_give_the_sequential_episodes_and_connect_evaluates_a_served_policy(procs, tiny_ckpt, tmp_path):
     from tests.client.loopback import endpoint
 
