@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+from koopmanflow.client.executor import BLENDS  # noqa: E402
 from koopmanflow.procs import stop  # noqa: E402
 from koopmanflow.protocol.transport import free_port  # noqa: E402
 
@@ -213,7 +214,9 @@ def plot(res: dict, png: Path) -> None:
         cells = [c for c in res["cells"].values() if (c["task"], c["horizon"]) == (task, T) and "delay_steps" in c]
         for s in sorted({_label(c) for c in cells}):
             pts = sorted((c["delay_steps"], 100 * c["success_rate"]) for c in cells if _label(c) == s)
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=s)
+            base = s.split(",")[0]  # one colour per join in every panel; dashed where fewer steps ran
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=s, ls="--" if "," in s else "-",
+                    color=f"C{BLENDS.index(base) if base in BLENDS else 9}")
         ax.set_title(f"{task}, T = {T}", fontsize=9)
         ax.set_xlabel("delay d (steps)")
         ax.set_ylabel("success % (50 episodes)")
