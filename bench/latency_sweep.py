@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("RERUN_ANALYTICS", "false")
-    from koopmanflow.evaluate import evaluate
+    from koopmanflow.evaluate import evaluate, write_json
 
     ckpts, rtc = _pairs(a.ckpt, "--ckpt"), _pairs(a.rtc_ckpt, "--rtc-ckpt")
     out = Path(a.out)
@@ -130,9 +130,7 @@ def main(argv: list[str] | None = None) -> int:
             if command not in cur.get("commands", []):
                 cur["commands"] = [*cur.get("commands", []), command]
             cur["episodes"] = a.episodes
-            tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-            tmp.write_text(json.dumps(cur, indent=1) + "\n")
-            os.replace(tmp, out)
+            write_json(out, cur)
             res.update(cur)
 
     def plan():

@@ -15,10 +15,7 @@ the chunk executing on a robot does).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -31,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--windows", type=int, default=256)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
+    from koopmanflow.evaluate import write_json
     from koopmanflow.policy.checkpoint import code_revision, load_checkpoint
     from koopmanflow.policy.dataset import SequenceSampler, load_replay_buffer
     from koopmanflow.policy.normalizer import Normalizer
@@ -66,11 +64,7 @@ def main(argv: list[str] | None = None) -> int:
            "rtc_max_delay": K, "training": cfg.get("training", {}), "code_revision": code_revision(),
            "command": " ".join(["python", "experiments/diag_rtc_prefix.py", *(argv if argv is not None else sys.argv[1:])]),
            "cells": cells}
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(res, indent=1) + "\n")
-    os.replace(tmp, out)
+    write_json(a.out, res)
     return 0
 
 

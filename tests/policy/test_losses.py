@@ -214,6 +214,14 @@ def _batch(B=12, T=4, seed=1):
     return {"agent_pos": torch.randn(B, 2, 5, generator=g)}, torch.randn(B, T, 3, generator=g)
 
 
+def _fix_prefix(monkeypatch, d: int) -> None:
+    """Every sample's prefix is its first d steps (instead of a drawn delay)."""
+    import koopmanflow.policy.losses as L
+
+    monkeypatch.setattr(L, "rtc_prefix", lambda B, T, K, gen=None, device="cpu":
+                        (torch.arange(T) < d).unsqueeze(0).expand(B, T).clone())
+
+
 def test_rtc_with_no_prefix_is_todays_loss(monkeypatch):
     import koopmanflow.policy.losses as L
 
@@ -233,13 +241,10 @@ def test_rtc_with_no_prefix_is_todays_loss(monkeypatch):
 
 
 def test_rtc_puts_no_loss_on_the_prefix_and_gives_it_at_flow_time_1(monkeypatch):
-    import koopmanflow.policy.losses as L
-
     p, model, teacher = _rtc_pair()
     obs, x1 = _batch()
     d = 2
-    monkeypatch.setattr(L, "rtc_prefix", lambda B, T, K, gen=None, device="cpu":
-                        (torch.arange(T) < d).unsqueeze(0).expand(B, T).clone())
+    _fix_prefix(monkeypatch, d)
     seen = []
     real = KoopmanFlowNet.velocity
 
@@ -269,13 +274,10 @@ def test_rtc_puts_no_loss_on_the_prefix_and_gives_it_at_flow_time_1(monkeypatch)
 
 
 def test_rtc_prefix_noise_shows_one_noisy_prefix_to_student_and_teacher(monkeypatch):
-    import koopmanflow.policy.losses as L
-
     p, model, teacher = _rtc_pair()
     obs, x1 = _batch()
     d = 2
-    monkeypatch.setattr(L, "rtc_prefix", lambda B, T, K, gen=None, device="cpu":
-                        (torch.arange(T) < d).unsqueeze(0).expand(B, T).clone())
+    _fix_prefix(monkeypatch, d)
     seen = []
     real = KoopmanFlowNet.velocity
 
