@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
+from koopmanflow.evaluate import write_json  # noqa: E402
 from koopmanflow.policy.checkpoint import code_revision  # noqa: E402
 from koopmanflow.procs import stop  # noqa: E402
 from koopmanflow.protocol.transport import free_port  # noqa: E402
@@ -102,10 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             res["runs"].append(r)
             print(json.dumps(r), flush=True)
     res["load_avg_after"] = os.getloadavg()[0]
-    out = Path(a.out)
-    tmpf = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    tmpf.write_text(json.dumps(res, indent=1) + "\n")
-    os.replace(tmpf, out)
+    write_json(a.out, res)
     return 0
 
 
