@@ -428,6 +428,10 @@ def _experiments() -> dict[str, Experiment]:
     out.append(Experiment("rtc-metaworld", "small", (*_T4, "train.num_threads=1", "model.rtc_max_delay=2"), 1500,
                           _MW_DATA.format(task="metaworld-<task>", short="<task>"),
                           "a MetaWorld task trained for real-time chunking (prefixes up to 2 of 4 steps): the latency sweep"))
+    out.append(Experiment("rtc-noise-metaworld", "small", (*_T4, "train.num_threads=1", "model.rtc_max_delay=2",
+                                                           "train.rtc_prefix_noise=0.05"), 1500,
+                          _MW_DATA.format(task="metaworld-<task>", short="<task>"),
+                          "rtc-metaworld with noise on the prefix in training (std 0.05, as bucket-rtc-noise)"))
     out.append(Experiment("bucket-rtc", "small", (*_DEXART, "train.num_threads=1", "model.rtc_max_delay=2"), 4000,
                           _DEXART_DATA.format(task="dexart-bucket"),
                           "dexart-bucket trained for real-time chunking (prefixes up to 2 of 4 steps): the latency sweep's rtc cells"))
