@@ -34,6 +34,14 @@ Joins (``blend``), on the steps both the queue and a new chunk cover:
   every request carries the committed prefix, the queued actions for the lead's steps, which the
   policy continues; the new chunk then replaces the queue from its first usable step. A policy that
   takes no prefix makes this ``replace``.
+- ``bid``: bidirectional decoding's backward coherence (Liu et al. 2024, arXiv 2408.17355), without
+  its forward contrast: every request draws ``BID_SAMPLES`` chunks (noise seeds seed + i, or fresh
+  noise; one batched call in process, concurrent requests that the server batches when served) and
+  the one most coherent with what runs now replaces the queue from its first usable step. Coherence,
+  on the n steps both cover: sum_i rho^i |new_i - queued_i|^2, rho = ``BID_DECAY``. Where they share
+  no step (T = 4, 3 executed, d >= 1) it falls back on the seam itself, |first new action - last
+  executed action|^2 (ours; so does rho's value: the paper tunes its own). The episode's first chunk
+  is sample 0. It works with any policy, and costs BID_SAMPLES times the inference.
 A *seam* is the step at which a chunk's first action is executed; the runner measures the jumps
 there against those inside chunks. Each queued action carries its chunk's v_inv / v_var energies at
 that step (``energy`` after ``act``), mixed by a join with the same weights as the action.
@@ -63,11 +71,15 @@ from .chunk import Chunk, ChunkSource
 log = logging.getLogger("koopmanflow.client")
 
 BLENDS: tuple[str, ...] = ("replace", "weighted_average", "average", "conservative", "temporal_ensemble", "crossfade",
-                           "rtc")
+                           "rtc", "bid")
 AGGREGATE_WEIGHTS = {"weighted_average": (0.3, 0.7), "average": (0.5, 0.5), "conservative": (0.7, 0.3)}
 """(weight of the queued action, weight of the new chunk's) for LeRobot's aggregate functions."""
 TEMPORAL_ENSEMBLE_M = 0.01
 """ACT's temporal ensembling constant: weights exp(-m i) over a step's predictions, oldest first."""
+BID_SAMPLES = 8
+"""Chunks drawn per request by ``bid``."""
+BID_DECAY = 0.5
+"""rho of ``bid``'s coherence: the weight of the i-th shared step is rho^i (ours)."""
 
 
 @dataclass
@@ -80,6 +92,7 @@ class ExecutorStats:
     failures: int = 0  # requests that raised (timeouts, refusals)
     retries: int = 0
     failovers: int = 0
+    bid_switches: int = 0  # bid: chunks for which a sample other than the first was the most coherent
     dropped_steps: int = 0  # chunk steps skipped because the chunk arrived after they were due
     late_steps: int = 0  # steps the old chunk ran because the new one, already due, had not arrived
     stale: int = 0  # chunks that arrived after every step they cover
@@ -129,6 +142,9 @@ class ChunkExecutor:
         self.nfe, self.seed, self.recording = nfe, seed, recording
         # enough workers for every chunk in flight at the longest lead (T - 1 steps, one ask a step)
         self._pool = ThreadPoolExecutor(max_workers=self.horizon, thread_name_prefix="kf-request")
+        # bid's sample requests, one pool level below the request that gathers them (no worker waits on its own pool)
+        self._sample_pool = (ThreadPoolExecutor(max_workers=self.horizon * BID_SAMPLES, thread_name_prefix="kf-sample")
+                             if blend == "bid" else None)
         self.stats = ExecutorStats()
         self.generation = 0
         self.seam = False  # whether the last act() executed a chunk's first action
@@ -158,9 +174,12 @@ class ChunkExecutor:
         self._inflight: list[_Request] = []
         self._next_ask: int | None = None  # None: ask when nothing is queued for the step
         self._hold = self.safe_action.copy()
+        self._executed = False  # whether this episode has executed a chunk's action (bid's seam needs one)
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
+        if self._sample_pool is not None:
+            self._sample_pool.shutdown(wait=False, cancel_futures=True)
 
     # ------------------------------------------------------------------ the one call per step
     def act(self, obs: Mapping[str, np.ndarray], step: int, wait: float | None = None) -> tuple[np.ndarray, bool]:
@@ -187,6 +206,7 @@ class ChunkExecutor:
         if not np.array_equal(clipped, a):
             self.stats.clipped += 1
         self._hold = clipped.astype(np.float32, copy=True)
+        self._executed = True
         return self._hold.copy(), False
 
     def committed(self, start: int, n: int) -> np.ndarray:
@@ -214,9 +234,53 @@ class ChunkExecutor:
         kw = {}
         if self.blend == "rtc" and usable > step:  # the steps the old chunk still runs before this one is used
             kw["prefix"] = self.committed(step, usable - step)
-        fut = self._pool.submit(self.source.act, snapshot, episode=self.episode, step=step, nfe=self.nfe,
-                                seed=self.seed, recording=self.recording, **kw)
+        if self.blend == "bid":
+            fut = self._pool.submit(self._samples, snapshot, step)
+        else:
+            fut = self._pool.submit(self.source.act, snapshot, episode=self.episode, step=step, nfe=self.nfe,
+                                    seed=self.seed, recording=self.recording, **kw)
         self._inflight.append(_Request(fut, step, usable, self.generation))
+
+    def _samples(self, obs: Mapping[str, np.ndarray], step: int) -> list[Chunk]:
+        """bid: BID_SAMPLES chunks for one observation; the ones that failed are left out (all failed:
+        the first error is raised). No recording: the server cannot know which sample runs."""
+        seeds = [None if self.seed is None else self.seed + i for i in range(BID_SAMPLES)]
+        many = getattr(self.source, "act_samples", None)
+        if many is not None:
+            return many(obs, seeds, episode=self.episode, step=step, nfe=self.nfe)
+        futs = [self._sample_pool.submit(self.source.act, obs, episode=self.episode, step=step, nfe=self.nfe, seed=s)
+                for s in seeds]
+        out, errors = [], []
+        for f in futs:
+            try:
+                out.append(f.result())
+            except Exception as e:  # noqa: BLE001 - the others may still answer
+                errors.append(e)
+        if not out:
+            raise errors[0]
+        return out
+
+    def _coherent(self, chunks: list[Chunk], req: _Request, start: int) -> Chunk:
+        """bid: the chunk most coherent with what runs now (see the module's doc); sample 0 before the
+        episode has executed anything."""
+        A = self.low.shape[0]
+        ok = [c for c in chunks if np.shape(c.actions) == (self.horizon, A) and np.isfinite(c.actions).all()]
+        if not ok or not self._executed or start >= req.asked + self.horizon:
+            return (ok or chunks)[0]
+        shared = []
+        while start + len(shared) < req.asked + self.horizon and start + len(shared) in self._queue:
+            shared.append(self._queue[start + len(shared)][:A])
+        costs = []
+        for c in ok:
+            a = np.asarray(c.actions, np.float64)[start - req.asked:]
+            if shared:
+                d = a[: len(shared)] - np.asarray(shared, np.float64)
+                costs.append(float(((d * d).sum(1) * BID_DECAY ** np.arange(len(shared))).sum()))
+            else:
+                costs.append(float(((a[0] - self._hold) ** 2).sum()))
+        best = int(np.argmin(costs))
+        self.stats.bid_switches += int(ok[best] is not chunks[0])
+        return ok[best]
 
     def _collect(self, step: int, wait: float) -> None:
         """Install the chunks in flight that are usable at ``step`` and have arrived, oldest first;
@@ -246,7 +310,9 @@ class ChunkExecutor:
                 continue
             self._install(chunk, req, step)
 
-    def _install(self, chunk: Chunk, req: _Request, step: int) -> None:
+    def _install(self, chunk: Chunk | list[Chunk], req: _Request, step: int) -> None:
+        if isinstance(chunk, list):  # bid's samples: the most coherent one
+            chunk = self._coherent(chunk, req, max(step, req.usable_from))
         self.stats.rtt_ms.append(chunk.rtt_ms)
         self.stats.infer_ms.append(chunk.infer_ms)
         self.stats.retries += chunk.attempts - 1
@@ -287,7 +353,7 @@ class ChunkExecutor:
                 tot, wsum = tot + w * new, wsum + w
                 self._te[s] = (tot, wsum, n + 1)
                 self._queue[s] = (tot / wsum).astype(np.float32)
-            elif old is None or self.blend in ("replace", "rtc"):
+            elif old is None or self.blend in ("replace", "rtc", "bid"):
                 self._queue[s] = new
             elif self.blend == "crossfade":
                 w = (s - start + 1) / (shared + 1) if s - start < shared else 1.0
@@ -310,7 +376,8 @@ class ExecutionArgs:
                           "LeRobot's weighted_average (0.3 old / 0.7 new), average, conservative (0.7 / 0.3), "
                           "ACT's temporal_ensemble (weights exp(-0.01 i)), crossfade (a linear ramp from the queued "
                           "actions to the new chunk across the steps both cover), or rtc (the request carries the "
-                          "committed actions, which a policy trained with model.rtc_max_delay continues)")
+                          "committed actions, which a policy trained with model.rtc_max_delay continues), or bid (8 chunks drawn a "
+                          "request, the one most coherent with the queued actions used: bidirectional decoding)")
     n_action_steps: int | None = arg(None, metavar="N",
                                      help="execute N actions of each chunk before the next is used (default: the "
                                           "checkpoint's); under a delay d, N <= T - 1 - d leaves steps that two "

@@ -115,3 +115,15 @@ def test_workers_give_the_sequential_episodes_and_connect_evaluates_a_served_pol
     assert [e["actions_sha1"] for e in c["per_episode"]] == [e["actions_sha1"] for e in a["per_episode"]]
     rc, out = _run(procs, "--ckpt", ck, *common, "--workers", 0)
     assert rc == 2 and "--workers must be >= 1" in out
+
+
+def test_bid_through_a_served_kf_serve_draws_samples_and_picks_among_them(procs, tiny_ckpt, tmp_path):
+    ck = tiny_ckpt(ENV_ID)
+    rc, out = _run(procs, "--ckpt", ck, "--env", ENV_ID, "--episodes", 1, "--max-steps", 16, "--seed", 3,
+                   "--serve", "--delay-steps", 1, "--blend", "bid", "--json", tmp_path / "bid.json")
+    assert rc == 0, out
+    r = json.loads((tmp_path / "bid.json").read_text())
+    ex = r["execution"]
+    assert r["mode"] == "served" and ex["blend"] == "bid" and ex["delay_steps"] == 1
+    # a random tiny policy's samples differ, so the most coherent one is not always the first
+    assert ex["bid_switches"] > 0 and r["failures"] == 0 and r["holds"] == 0

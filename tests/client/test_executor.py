@@ -312,3 +312,88 @@ def test_rtc_sends_the_committed_prefix_and_replaces_from_the_first_usable_step(
     np.testing.assert_array_equal(src.prefixes[1][:, 0], [2.0, 3.0])
     np.testing.assert_array_equal(src.prefixes[2][:, 0], [104.0, 105.0])  # chunk 1 (asked at 2) at steps 6, 7
     assert acts == [0, 1, 2, 3, 102, 103, 104, 105, 202, 203]
+
+
+class SampleSource(StepSource):
+    """bid's samples: actions[i] = asked step + i + off(seed, asked step, i), so each noise seed draws
+    a chunk of its own."""
+
+    def __init__(self, off):
+        super().__init__()
+        self.off, self.seeds = off, []
+
+    def act(self, obs, *, step=0, seed=None, **kw):
+        self.seeds.append((step, seed))
+        c = super().act(obs, step=step, seed=seed, **kw)
+        c.actions = c.actions + np.array([self.off(seed, step, i) for i in range(T)], np.float32)[:, None]
+        return c
+
+
+def test_bid_draws_its_samples_and_keeps_the_one_closest_to_the_queue_on_the_shared_steps():
+    table = {0: [0, 9, 9, 9, 9, 9, 9, 9], 4: [6, 0.5, 9, -1, 9, 2, 9, 9]}  # sample j of the request at step t
+    src = SampleSource(lambda seed, step, i: table[step][seed])
+    ex = ChunkExecutor(src, None, None, blend="bid", seed=0)
+    acts = [float(ex.act(OBS, t)[0][0]) for t in range(8)]
+    # 8 samples a request, seeds 0 .. 7; the first chunk is sample 0 (offset 0: nothing ran yet)
+    assert sorted(src.seeds) == [(s, j) for s in (0, 4) for j in range(8)]
+    # at step 4 the queue holds 4 .. 7 (offset 0) on the 4 steps both cover: sample 1 (offset 0.5)
+    # is closest there (cost 0.25 (1 + rho + rho^2 + rho^3)); sample 0 has offset 6
+    assert acts == pytest.approx([0, 1, 2, 3, 4.5, 5.5, 6.5, 7.5])
+    assert ex.stats.bid_switches == 1 and ex.stats.chunks == 2
+
+
+def test_bid_without_a_shared_step_keeps_the_smallest_seam(monkeypatch):
+    # all 8 executed: nothing queued when the next chunk comes, so the seam itself decides
+    table = {0: [0, 9, 9, 9, 9, 9, 9, 9], 8: [0, 9, 9, -1, 6, 0.5, 9, 9]}
+    src = SampleSource(lambda seed, step, i: table[step][seed])
+    ex = ChunkExecutor(src, None, None, blend="bid", seed=0, n_action_steps=8)
+    acts = [float(ex.act(OBS, t)[0][0]) for t in range(9)]
+    # after 7, step 8's samples start at 8 + table[j]: sample 3 (offset -1) starts at 7, no jump
+    assert acts[:8] == pytest.approx(list(range(8))) and acts[8] == pytest.approx(7.0)
+
+
+@pytest.mark.parametrize("rho,winner", [(0.5, 1.0), (0.1, 2.0)])
+def test_bid_weights_the_shared_steps_by_rho_to_the_i(monkeypatch, rho, winner):
+    import koopmanflow.client.executor as executor
+
+    monkeypatch.setattr(executor, "BID_DECAY", rho)
+    # request at step 4: sample 1 is off by 1 on all 4 shared steps (cost 1 + rho + rho^2 + rho^3); sample 2
+    # is exact on the first and off by 2 on the others (4 (rho + rho^2 + rho^3)); the rest are far off.
+    # rho = 0.5: 1.875 against 3.5, sample 1; rho = 0.1: 1.111 against 0.444, sample 2
+    def off(seed, step, i):
+        if step == 0:
+            return 0.0 if seed == 0 else 50.0
+        return {1: 1.0, 2: 0.0 if i == 0 else 2.0}.get(seed, 50.0)
+
+    ex = ChunkExecutor(SampleSource(off), None, None, blend="bid", seed=0)
+    acts = [float(ex.act(OBS, t)[0][0]) for t in range(6)]
+    assert acts[4] == pytest.approx(4.0 + (winner == 1.0)) and acts[5] == pytest.approx(5.0 + winner)
+
+
+def test_bid_uses_the_samples_that_answered_and_fails_only_when_none_did():
+    class Flaky(SampleSource):
+        def act(self, obs, *, step=0, seed=None, **kw):
+            if step == 4 and seed != 5 or step == 8:
+                raise PolicyTimeout("no replica")
+            return super().act(obs, step=step, seed=seed, **kw)
+
+    ex = ChunkExecutor(Flaky(lambda seed, step, i: 0.25 * seed), None, None, blend="bid", seed=0)
+    acts = [float(ex.act(OBS, t)[0][0]) for t in range(9)]
+    assert acts[4:8] == pytest.approx([5.25 + i for i in range(4)])  # the one sample that answered at step 4
+    assert ex.stats.failures == 1 and "no replica" in ex.stats.last_error
+    ex.close()
+
+
+def test_bid_in_process_draws_all_samples_in_one_call_equal_to_single_calls(tiny_ckpt):
+    from koopmanflow.client import InProcessSource
+    from koopmanflow.server.local_policy import LocalPolicy
+
+    src = InProcessSource(LocalPolicy.load(tiny_ckpt("dexart-laptop")))
+    md = src.metadata
+    rng = np.random.default_rng(0)
+    obs = {k: rng.standard_normal((md.n_obs_steps, *s.shape)).astype(np.float32) for k, s in md.obs_spec.items()}
+    many = src.act_samples(obs, [3, 4, None], step=2)
+    assert len(many) == 3 and all(c.batch == 3 for c in many)
+    for c, s in zip(many[:2], (3, 4)):
+        np.testing.assert_allclose(c.actions, src.act(obs, seed=s).actions, atol=1e-5)
+    assert not np.allclose(many[0].actions, many[1].actions)  # the seeds draw different chunks
