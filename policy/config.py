@@ -422,9 +422,11 @@ def _experiments() -> dict[str, Experiment]:
                                   steps, data, "the T = 16 table (docs/benchmarks.md)"))
             if v == "koopmanflow":  # the latency sweep's rtc cells at T = 16: prefixes up to half the executed 8
                 out.append(Experiment(f"h16-{task}-rtc", cfg, ("model.n_action_steps=8", "train.num_threads=1",
-                                                               "train.compile=true", *sets, "model.rtc_max_delay=4"),
+                                                               "train.compile=true", *sets, "model.rtc_max_delay=4",
+                                                               "train.rtc_prefix_noise=0.05"),
                                       steps, data,
-                                      "T = 16 trained for real-time chunking (prefixes up to 4 of 8 executed): the latency sweep"))
+                                      "T = 16 trained for real-time chunking (prefixes up to 4 of 8 executed, noisy as in "
+                                      "bucket-rtc-noise): the latency sweep"))
     out.append(Experiment("rtc-metaworld", "small", (*_T4, "train.num_threads=1", "model.rtc_max_delay=2"), 1500,
                           _MW_DATA.format(task="metaworld-<task>", short="<task>"),
                           "a MetaWorld task trained for real-time chunking (prefixes up to 2 of 4 steps): the latency sweep"))
