@@ -35,13 +35,14 @@ Joins (``blend``), on the steps both the queue and a new chunk cover:
   policy continues; the new chunk then replaces the queue from its first usable step. A policy that
   takes no prefix makes this ``replace``.
 - ``bid``: bidirectional decoding's backward coherence (Liu et al. 2024, arXiv 2408.17355), without
-  its forward contrast: every request draws ``BID_SAMPLES`` chunks (noise seeds seed + i, or fresh
-  noise; one batched call in process, concurrent requests that the server batches when served) and
+  its forward contrast: every request draws ``BID_SAMPLES`` chunks (noise seeds seed + i * 2^31, or
+  fresh noise; one batched call in process, concurrent requests that the server batches when served) and
   the one most coherent with what runs now replaces the queue from its first usable step. Coherence,
   on the n steps both cover: sum_i rho^i |new_i - queued_i|^2, rho = ``BID_DECAY``. Where they share
   no step (T = 4, 3 executed, d >= 1) it falls back on the seam itself, |first new action - last
   executed action|^2 (ours; so does rho's value: the paper tunes its own). The episode's first chunk
-  is sample 0. It works with any policy, and costs BID_SAMPLES times the inference.
+  is sample 0 (the first that answered, if it failed). A chunk's round trip is its slowest sample's.
+  It works with any policy, and costs BID_SAMPLES times the inference.
 A *seam* is the step at which a chunk's first action is executed; the runner measures the jumps
 there against those inside chunks. Each queued action carries its chunk's v_inv / v_var energies at
 that step (``energy`` after ``act``), mixed by a join with the same weights as the action.
@@ -80,6 +81,8 @@ BID_SAMPLES = 8
 """Chunks drawn per request by ``bid``."""
 BID_DECAY = 0.5
 """rho of ``bid``'s coherence: the weight of the i-th shared step is rho^i (ours)."""
+BID_SEED_STRIDE = 2**31
+"""``bid``'s sample i draws its noise from seed + i * stride, so that episodes seeded s, s + 1, ... share no sample."""
 
 
 @dataclass
@@ -93,6 +96,7 @@ class ExecutorStats:
     retries: int = 0
     failovers: int = 0
     bid_switches: int = 0  # bid: chunks for which a sample other than the first was the most coherent
+    sample_failures: int = 0  # bid: samples that raised or came back non-finite / mis-shaped (the others were used)
     dropped_steps: int = 0  # chunk steps skipped because the chunk arrived after they were due
     late_steps: int = 0  # steps the old chunk ran because the new one, already due, had not arrived
     stale: int = 0  # chunks that arrived after every step they cover
@@ -235,20 +239,21 @@ class ChunkExecutor:
         if self.blend == "rtc" and usable > step:  # the steps the old chunk still runs before this one is used
             kw["prefix"] = self.committed(step, usable - step)
         if self.blend == "bid":
-            fut = self._pool.submit(self._samples, snapshot, step)
+            fut = self._pool.submit(self._samples, snapshot, step, self.episode, self.seed)
         else:
             fut = self._pool.submit(self.source.act, snapshot, episode=self.episode, step=step, nfe=self.nfe,
                                     seed=self.seed, recording=self.recording, **kw)
         self._inflight.append(_Request(fut, step, usable, self.generation))
 
-    def _samples(self, obs: Mapping[str, np.ndarray], step: int) -> list[Chunk]:
-        """bid: BID_SAMPLES chunks for one observation; the ones that failed are left out (all failed:
-        the first error is raised). No recording: the server cannot know which sample runs."""
-        seeds = [None if self.seed is None else self.seed + i for i in range(BID_SAMPLES)]
+    def _samples(self, obs: Mapping[str, np.ndarray], step: int, episode, seed: int | None) -> list[Chunk]:
+        """bid: BID_SAMPLES chunks for one observation (``episode`` and ``seed`` as at the ask); the ones
+        that failed are left out and counted (all failed: the first error is raised). No recording: the
+        server cannot know which sample runs."""
+        seeds = [None if seed is None else seed + i * BID_SEED_STRIDE for i in range(BID_SAMPLES)]
         many = getattr(self.source, "act_samples", None)
         if many is not None:
-            return many(obs, seeds, episode=self.episode, step=step, nfe=self.nfe)
-        futs = [self._sample_pool.submit(self.source.act, obs, episode=self.episode, step=step, nfe=self.nfe, seed=s)
+            return many(obs, seeds, episode=episode, step=step, nfe=self.nfe)
+        futs = [self._sample_pool.submit(self.source.act, obs, episode=episode, step=step, nfe=self.nfe, seed=s)
                 for s in seeds]
         out, errors = [], []
         for f in futs:
@@ -256,8 +261,15 @@ class ChunkExecutor:
                 out.append(f.result())
             except Exception as e:  # noqa: BLE001 - the others may still answer
                 errors.append(e)
+        if errors:
+            self.stats.sample_failures += len(errors)
+            self.stats.last_error = f"{type(errors[0]).__name__}: {errors[0]}"
+            log.warning("%d of %d bid samples for step %d failed: %s", len(errors), BID_SAMPLES, step, errors[0])
         if not out:
             raise errors[0]
+        slowest = max(c.rtt_ms for c in out)  # the request waited for every sample
+        for c in out:
+            c.rtt_ms = slowest
         return out
 
     def _coherent(self, chunks: list[Chunk], req: _Request, start: int) -> Chunk:
@@ -265,6 +277,7 @@ class ChunkExecutor:
         episode has executed anything."""
         A = self.low.shape[0]
         ok = [c for c in chunks if np.shape(c.actions) == (self.horizon, A) and np.isfinite(c.actions).all()]
+        self.stats.sample_failures += len(chunks) - len(ok) if ok else 0
         if not ok or not self._executed or start >= req.asked + self.horizon:
             return (ok or chunks)[0]
         shared = []

@@ -44,6 +44,11 @@ class _TimelineSource:
     def act(self, obs, *, episode=None, step: int = 0, **kw):
         return self.source.act(obs, episode=episode, step=step, rec_step=self.offsets.get(episode, 0) + step, **kw)
 
+    def __getattr__(self, name):  # act_samples (bid's batched draw) where the source has it: no recording to place
+        if name == "act_samples":
+            return getattr(self.source, name)
+        raise AttributeError(name)
+
 
 class PolicyEnv(gymnasium.Wrapper):
     def __init__(self, env: gymnasium.Env, source: ChunkSource, *, prefetch: int = 0, timeout: float = 1.0,

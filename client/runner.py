@@ -103,6 +103,8 @@ class RunSummary:
     dropped_steps: int = 0
     bid_switches: int = 0
     """--blend bid: chunks for which a sample other than the first was the most coherent"""
+    sample_failures: int = 0
+    """--blend bid: samples that failed or came back unusable (the chunk was picked among the others)"""
     analysis: dict | None = None
     """koopmanflow.telemetry.analysis.pool_stats over the episodes: v_var's correlation with the env's events, the naive
     high-pass's, v_inv's Event/Away ratio (with analysis_alpha)"""
@@ -342,6 +344,7 @@ def run_episodes(env, source: ChunkSource, *, episodes: int = 1, seed: int = 0, 
         mean_time_to_success=(float(np.mean([r.first_success_step for r in results if r.first_success_step is not None]))
                               if any(r.first_success_step is not None for r in results) else None),
         late_steps=s.late_steps, dropped_steps=s.dropped_steps, bid_switches=s.bid_switches,
+        sample_failures=s.sample_failures,
         realtime={"control_hz": 1.0 / period, "overruns": overruns, "lead_steps_sum": int(sum(leads)),
                   "lead_steps_n": len(leads), "mean_lead_steps": float(np.mean(leads)) if leads else 0.0,
                   "max_lead_steps": int(max(leads)) if leads else 0} if realtime else None,
@@ -365,7 +368,7 @@ def merge_summaries(parts: list[dict], episodes: list[EpisodeResult], env_id: st
     percentiles over every round trip, the seam ratio pooled over the episodes' seam and in-chunk steps."""
     sums = {k: sum(p["summary"][k] for p in parts) for k in ("steps", "chunks", "holds", "retries", "failovers",
                                                              "failures", "clipped", "rejected_chunks", "late_steps",
-                                                             "dropped_steps", "bid_switches")}
+                                                             "dropped_steps", "bid_switches", "sample_failures")}
     rtt = [x for p in parts for x in p["rtt_ms"]]
     inf = [x for p in parts for x in p["infer_ms"]]
     lengths = [e.steps for e in episodes]

@@ -302,7 +302,7 @@ def evaluate(ckpt: str | Path | None, env_id: str, *, episodes: int = 50, nfe: i
                       "blend": blend, "n_action_steps": int(n_action_steps or md.n_action_steps), "seam_ratio": summary.seam_ratio,
                       "max_jump": summary.max_jump, "mean_time_to_success": summary.mean_time_to_success,
                       "late_steps": summary.late_steps, "dropped_steps": summary.dropped_steps,
-                      "bid_switches": summary.bid_switches},
+                      "bid_switches": summary.bid_switches, "sample_failures": summary.sample_failures},
         "analysis": {**(summary.analysis or {}), "alpha": run_kw["analysis_alpha"], "window": 2,
                      "definitions": "koopmanflow/telemetry/analysis.py (the numbers kf-analyze reads from recordings)"},
         "per_episode": per,

@@ -324,8 +324,10 @@ class SampleSource(StepSource):
 
     def act(self, obs, *, step=0, seed=None, **kw):
         self.seeds.append((step, seed))
+        j = None if seed is None else seed // 2**31  # the sample: bid draws sample j from seed + j * 2^31
         c = super().act(obs, step=step, seed=seed, **kw)
-        c.actions = c.actions + np.array([self.off(seed, step, i) for i in range(T)], np.float32)[:, None]
+        c.actions = c.actions + np.array([self.off(j, step, i) for i in range(T)], np.float32)[:, None]
+        c.rtt_ms = 1.0 + (j or 0)
         return c
 
 
@@ -334,12 +336,14 @@ def test_bid_draws_its_samples_and_keeps_the_one_closest_to_the_queue_on_the_sha
     src = SampleSource(lambda seed, step, i: table[step][seed])
     ex = ChunkExecutor(src, None, None, blend="bid", seed=0)
     acts = [float(ex.act(OBS, t)[0][0]) for t in range(8)]
-    # 8 samples a request, seeds 0 .. 7; the first chunk is sample 0 (offset 0: nothing ran yet)
-    assert sorted(src.seeds) == [(s, j) for s in (0, 4) for j in range(8)]
+    # 8 samples a request, seeds 0 + j * 2^31 (episodes seeded 0, 1, ... share none); the first chunk is
+    # sample 0 (offset 0: nothing ran yet)
+    assert sorted(src.seeds) == [(s, j * 2**31) for s in (0, 4) for j in range(8)]
     # at step 4 the queue holds 4 .. 7 (offset 0) on the 4 steps both cover: sample 1 (offset 0.5)
     # is closest there (cost 0.25 (1 + rho + rho^2 + rho^3)); sample 0 has offset 6
     assert acts == pytest.approx([0, 1, 2, 3, 4.5, 5.5, 6.5, 7.5])
     assert ex.stats.bid_switches == 1 and ex.stats.chunks == 2
+    assert ex.stats.rtt_ms == [8.0, 8.0]  # a chunk's round trip is its slowest sample's
 
 
 def test_bid_without_a_shared_step_keeps_the_smallest_seam(monkeypatch):
@@ -373,14 +377,14 @@ def test_bid_weights_the_shared_steps_by_rho_to_the_i(monkeypatch, rho, winner):
 def test_bid_uses_the_samples_that_answered_and_fails_only_when_none_did():
     class Flaky(SampleSource):
         def act(self, obs, *, step=0, seed=None, **kw):
-            if step == 4 and seed != 5 or step == 8:
+            if step == 4 and seed != 5 * 2**31 or step == 8:
                 raise PolicyTimeout("no replica")
             return super().act(obs, step=step, seed=seed, **kw)
 
     ex = ChunkExecutor(Flaky(lambda seed, step, i: 0.25 * seed), None, None, blend="bid", seed=0)
     acts = [float(ex.act(OBS, t)[0][0]) for t in range(9)]
     assert acts[4:8] == pytest.approx([5.25 + i for i in range(4)])  # the one sample that answered at step 4
-    assert ex.stats.failures == 1 and "no replica" in ex.stats.last_error
+    assert ex.stats.sample_failures == 7 + 8 and ex.stats.failures == 1 and "no replica" in ex.stats.last_error
     ex.close()
 
 
@@ -397,3 +401,15 @@ def test_bid_in_process_draws_all_samples_in_one_call_equal_to_single_calls(tiny
     for c, s in zip(many[:2], (3, 4)):
         np.testing.assert_allclose(c.actions, src.act(obs, seed=s).actions, atol=1e-5)
     assert not np.allclose(many[0].actions, many[1].actions)  # the seeds draw different chunks
+
+
+def test_the_recording_timeline_wrapper_keeps_bids_batched_draw():
+    from koopmanflow.client.gym_wrapper import _TimelineSource
+
+    class Batched(StepSource):
+        def act_samples(self, obs, seeds, **kw):
+            return ["batched", len(seeds)]
+
+    wrapped = _TimelineSource(Batched(), {})
+    assert wrapped.act_samples(OBS, [1, 2]) == ["batched", 2]
+    assert not hasattr(_TimelineSource(StepSource(), {}), "act_samples")  # a source without one: 8 single calls
