@@ -280,9 +280,7 @@ class ChunkExecutor:
         self.stats.sample_failures += len(chunks) - len(ok) if ok else 0
         if not ok or not self._executed or start >= req.asked + self.horizon:
             return (ok or chunks)[0]
-        shared = []
-        while start + len(shared) < req.asked + self.horizon and start + len(shared) in self._queue:
-            shared.append(self._queue[start + len(shared)][:A])
+        shared = [self._queue[s][:A] for s in range(start, start + self._shared(start, req.asked + self.horizon))]
         costs = []
         for c in ok:
             a = np.asarray(c.actions, np.float64)[start - req.asked:]
@@ -323,6 +321,14 @@ class ChunkExecutor:
                 continue
             self._install(chunk, req, step)
 
+    def _shared(self, start: int, end: int) -> int:
+        """How many steps from ``start`` on (before ``end``) the queue covers, contiguously: the steps a
+        new chunk covering start .. end - 1 shares with it."""
+        n = 0
+        while start + n < end and start + n in self._queue:
+            n += 1
+        return n
+
     def _install(self, chunk: Chunk | list[Chunk], req: _Request, step: int) -> None:
         if isinstance(chunk, list):  # bid's samples: the most coherent one
             chunk = self._coherent(chunk, req, max(step, req.usable_from))
@@ -354,9 +360,7 @@ class ChunkExecutor:
             if e.shape == (self.horizon,) and np.isfinite(e).all():
                 energies[:, j] = e
         a = np.concatenate([a, energies], axis=1)  # (T, A + 2): a join mixes the energies as it mixes the actions
-        shared = 0  # crossfade: the steps from start on that the queue covers too (contiguous)
-        while start + shared < end and start + shared in self._queue:
-            shared += 1
+        shared = self._shared(start, end)  # crossfade's ramp length
         for s in range(start, end):
             new = a[s - req.asked]
             old = self._queue.get(s)

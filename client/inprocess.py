@@ -45,10 +45,7 @@ class InProcessSource:
             kw["prefixes"] = [np.asarray(prefix, np.float32)]
         out = self.policy.infer({k: v[None] for k, v in checked.items()}, nfe=nfe or self._meta.default_nfe,
                                 seeds=[seed], **kw)
-        ms = (time.perf_counter() - t0) * 1e3
-        return Chunk(actions=np.asarray(out["actions"][0], np.float32), energy_inv=np.asarray(out["energy_inv"][0]),
-                     energy_var=np.asarray(out["energy_var"][0]), step=step, rtt_ms=ms, infer_ms=ms, total_ms=ms,
-                     replica="local")
+        return _row(out, 0, step, (time.perf_counter() - t0) * 1e3, 1)
 
     def act_samples(self, obs: Mapping[str, np.ndarray], seeds: list[int | None], *, episode=None, step: int = 0,
                     nfe: int | None = None) -> list[Chunk]:
@@ -60,6 +57,11 @@ class InProcessSource:
         out = self.policy.infer({k: np.repeat(v[None], n, axis=0) for k, v in checked.items()},
                                 nfe=nfe or self._meta.default_nfe, seeds=list(seeds))
         ms = (time.perf_counter() - t0) * 1e3
-        return [Chunk(actions=np.asarray(out["actions"][i], np.float32), energy_inv=np.asarray(out["energy_inv"][i]),
-                      energy_var=np.asarray(out["energy_var"][i]), step=step, rtt_ms=ms, infer_ms=ms, total_ms=ms,
-                      replica="local", batch=n) for i in range(n)]
+        return [_row(out, i, step, ms, n) for i in range(n)]
+
+
+def _row(out: Mapping[str, np.ndarray], i: int, step: int, ms: float, batch: int) -> Chunk:
+    """Row i of a batched ``infer`` as the Chunk a server's reply would give (its time: the whole call's)."""
+    return Chunk(actions=np.asarray(out["actions"][i], np.float32), energy_inv=np.asarray(out["energy_inv"][i]),
+                 energy_var=np.asarray(out["energy_var"][i]), step=step, rtt_ms=ms, infer_ms=ms, total_ms=ms,
+                 replica="local", batch=batch)
