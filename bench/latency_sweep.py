@@ -207,8 +207,13 @@ def plot(res: dict, png: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = sorted({(c["task"], c["horizon"]) for c in res["cells"].values() if "delay_steps" in c})
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
-    for ax, (task, T) in zip(axes[0], tasks):
+    names, horizons = sorted({t for t, _ in tasks}), sorted({T for _, T in tasks})  # a row per horizon
+    fig, axes = plt.subplots(len(horizons), len(names), figsize=(4.2 * len(names), 3.4 * len(horizons)), squeeze=False)
+    for ax in axes.flat:
+        ax.set_visible(False)
+    for task, T in tasks:
+        ax = axes[horizons.index(T)][names.index(task)]
+        ax.set_visible(True)
         cells = [c for c in res["cells"].values() if (c["task"], c["horizon"]) == (task, T) and "delay_steps" in c]
         for s in sorted({_label(c) for c in cells}):
             pts = sorted((c["delay_steps"], 100 * c["success_rate"]) for c in cells if _label(c) == s)
