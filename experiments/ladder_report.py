@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 from pathlib import Path
@@ -328,6 +329,8 @@ def markdown_budget(tab: dict) -> str:
     lines = ["| task | method | steps | success % per seed | mean | spread (max - min) | held-out MSE (mean) |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for task, methods in sorted(tab.items()):
+        if task not in BUDGET_TASKS:  # the ladder's other tasks at the chosen budget: their own table
+            continue
         for label, by_steps in methods.items():
             for steps, row in sorted(by_steps.items()):
                 seeds = sorted(row["seeds"].items())
@@ -335,6 +338,111 @@ def markdown_budget(tab: dict) -> str:
                 lines.append(f"| {task} | {label} | {steps} | " + " / ".join(f"{c['success_pct']:g}" for _, c in seeds)
                              + f" | {row['mean_pct']:g} | {row['spread_pct']:g} | "
                              + (f"{sum(mse) / len(mse):.2g}" if mse else "-") + " |")
+    return "\n".join(lines)
+
+
+BUDGET_TASKS = ("metaworld-plate-slide", "metaworld-lever-pull")  # experiments/budget_seeds.sh's own TASKS
+BUDGET_STEPS = (1500, 4000, 8000)
+BUDGET_RANGE = 20  # docs/benchmarks.md's pre-registered rule: every (task, method) range below 20 points
+LADDER_SEEDS = 3
+
+
+def chosen_budget(tab: dict | None) -> dict:
+    """docs/benchmarks.md's rule for the ladder's budget: the smallest of BUDGET_STEPS at which every
+    (task, method) of the budget study has its 3 seeds with a range below BUDGET_RANGE points; where
+    none does, the largest. ``steps`` stays None while a budget it depends on lacks a seed."""
+    tab = tab or {}
+    per: dict = {}
+    steps, why = None, None
+    for n in BUDGET_STEPS:
+        rows = [tab.get(task, {}).get(label, {}).get(n) for task in BUDGET_TASKS for _, label in BUDGET_METHODS]
+        complete = all(r is not None and len(r["seeds"]) >= LADDER_SEEDS for r in rows)
+        worst = max((r["spread_pct"] for r in rows if r is not None), default=None)
+        per[n] = {"complete": complete, "max_spread_pct": worst, "qualifies": complete and worst < BUDGET_RANGE}
+        if steps is None and why is None:
+            if not complete:
+                why = f"waiting for the {n}-step row"
+            elif per[n]["qualifies"]:
+                steps, why = n, f"every seed range below {BUDGET_RANGE} points"
+    if steps is None and why is None:
+        steps, why = BUDGET_STEPS[-1], f"no budget qualifies: the largest (every {BUDGET_RANGE}-point rule failed)"
+    return {"steps": steps, "why": why, "by_steps": per}
+
+
+def _se_binom(p1: float, n1: int, p2: float, n2: int) -> float:
+    return 100 * math.sqrt(p1 * (1 - p1) / n1 + p2 * (1 - p2) / n2)
+
+
+def ladder_at(tab: dict | None, steps: int) -> dict:
+    """The MetaWorld ladder at one budget from the budget folder's cells: per task and method the mean
+    success % over its seeds with their range, and docs/benchmarks.md's pre-registered comparison
+    (KoopmanFlow minus cfm, its SE the larger of the seeds' and the episodes', a lead at >= 2 SE);
+    the MetaWorld mean likewise once every task has its 3 seeds a method."""
+    tab = tab or {}
+    out: dict = {"steps": steps, "tasks": {}}
+    ses, gaps, means = [], [], {label: [] for _, label in BUDGET_METHODS}
+    for t in METAWORLD:
+        cell: dict = {}
+        for _, label in BUDGET_METHODS:
+            row = tab.get(f"metaworld-{t}", {}).get(label, {}).get(steps)
+            if row is None:
+                cell[label] = None
+                continue
+            pct = [c["success_pct"] for c in row["seeds"].values()]
+            succ = sum(c["successes"] for c in row["seeds"].values())
+            eps = sum(c["episodes"] for c in row["seeds"].values())
+            cell[label] = {"seeds": len(pct), "mean_pct": round(sum(pct) / len(pct), 1), "min_pct": min(pct),
+                           "max_pct": max(pct), "sd_pct": statistics.stdev(pct) if len(pct) > 1 else None,
+                           "successes": succ, "episodes": eps}
+        a, b = (cell[label] for _, label in BUDGET_METHODS)
+        if a and b and a["seeds"] >= LADDER_SEEDS and b["seeds"] >= LADDER_SEEDS:
+            gap = a["mean_pct"] - b["mean_pct"]
+            se = max(math.sqrt(a["sd_pct"] ** 2 / a["seeds"] + b["sd_pct"] ** 2 / b["seeds"]),
+                     _se_binom(a["successes"] / a["episodes"], a["episodes"], b["successes"] / b["episodes"], b["episodes"]))
+            cell["gap"] = {"points": round(gap, 1), "se": round(se, 1), "verdict": _verdict(gap, se)}
+            ses.append(se), gaps.append(gap)
+            for _, label in BUDGET_METHODS:
+                means[label].append(cell[label]["mean_pct"])
+        else:
+            cell["gap"] = None
+        out["tasks"][t] = cell
+    if len(gaps) == len(METAWORLD):
+        gap, se = sum(gaps) / len(gaps), math.sqrt(sum(s * s for s in ses)) / len(ses)
+        out["metaworld_mean"] = {**{label: round(sum(m) / len(m), 1) for label, m in means.items()},
+                                 "gap": {"points": round(gap, 1), "se": round(se, 1), "verdict": _verdict(gap, se)}}
+    else:
+        out["metaworld_mean"] = None
+    return out
+
+
+def _verdict(gap: float, se: float) -> str:
+    kf, cfm = (label for _, label in BUDGET_METHODS)
+    if gap > 0 and gap >= 2 * se:
+        return f"{kf} leads"
+    if gap < 0 and -gap >= 2 * se:
+        return f"{cfm} leads"
+    return "within noise"
+
+
+def markdown_ladder_at(lad: dict) -> str:
+    lines = ["| method | " + " | ".join(METAWORLD) + " | MetaWorld mean |", "| --- |" + " --- |" * (len(METAWORLD) + 1)]
+    mm = lad["metaworld_mean"]
+    for _, label in BUDGET_METHODS:
+        cells = []
+        for t in METAWORLD:
+            c = lad["tasks"][t][label]
+            if c is None:
+                cells.append("not run")
+            else:
+                cells.append(f"{c['mean_pct']:g} ({c['min_pct']:g}-{c['max_pct']:g})"
+                             + ("" if c["seeds"] >= LADDER_SEEDS else f", {c['seeds']} of {LADDER_SEEDS} seeds"))
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {mm[label]:g} |" if mm else
+                     f"| {label} | " + " | ".join(cells) + " | - |")
+
+    def gap(g: dict | None) -> str:
+        return "-" if g is None else f"{g['points']:+g} (SE {g['se']:g}): {g['verdict']}"
+    lines.append("| gap (KoopmanFlow - cfm) | " + " | ".join(gap(lad["tasks"][t]["gap"]) for t in METAWORLD)
+                 + f" | {gap(mm['gap'] if mm else None)} |")
     return "\n".join(lines)
 
 
@@ -449,9 +557,15 @@ def main(argv: list[str] | None = None) -> int:
             (bud, "Budget and seeds (experiments/budget_seeds.sh; 50 episodes a cell):", markdown_budget)):
         if data:
             print(f"\n{title}\n\n{md(data)}")
+    choice = chosen_budget(bud)
+    lad_at = ladder_at(bud, choice["steps"]) if choice["steps"] else None
+    print(f"\nThe ladder's budget by the rule: {choice['steps'] or 'not yet'} ({choice['why']})")
+    if lad_at:
+        print(f"\nThe ladder at {choice['steps']} steps (success %, the mean of {LADDER_SEEDS} training seeds (min-max); "
+              f"50 episodes a seed):\n\n{markdown_ladder_at(lad_at)}")
     if a.json:
         Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "bucket_claim": bc, "h16": t16, "budget": bud,
-                                            "paper": PAPER}, indent=1) + "\n")
+                                            "budget_choice": choice, "ladder_at_budget": lad_at, "paper": PAPER}, indent=1) + "\n")
     if a.png:
         plot(lad, Path(a.png))
     return 0

@@ -251,3 +251,75 @@ def test_a_results_folder_in_the_earlier_layout_still_makes_its_tables(tmp_path)
     _, summary = report(res)
     assert summary["ablations"]["metaworld-lever-pull"]["KoopmanFlow (default)"]["successes"] == 45
     assert summary["seeds"]["KoopmanFlow (w/o L_decoupled) NFE 1"]["MetaWorld mean"] == 70.0
+
+
+def _budget_cell(d: Path, task: str, method: str, seed: int, steps: int, successes: int) -> None:
+    f = d / f"metaworld-{task}-ladder-metaworld-{method}-seed{seed}-steps{steps}.json"
+    _result(f, successes)
+    cell = json.loads(f.read_text())
+    cell["env"] = f"metaworld-{task}"
+    f.write_text(json.dumps(cell))
+
+
+BUDGET_STUDY = ("plate-slide", "lever-pull")
+
+
+def _budget_row(d: Path, steps: int, per_seed: dict) -> None:
+    """Both study tasks and methods at ``steps``: per_seed[(task, method)] is the successes of seeds 0-2."""
+    for task in BUDGET_STUDY:
+        for m in ("koopmanflow", "cfm"):
+            for seed, n in enumerate(per_seed.get((task, m), (40, 40, 40))):
+                _budget_cell(d, task, m, seed, steps, n)
+
+
+def test_the_ladder_budget_is_the_smallest_where_every_seed_range_is_below_20_points(tmp_path):
+    res = tmp_path / "results"
+    d = res / "budget"
+    _budget_row(d, 1500, {("plate-slide", "cfm"): (20, 30, 40)})  # range 40 points: fails
+    _budget_row(d, 4000, {("lever-pull", "cfm"): (30, 25, 35)})  # range 20 points: fails (below 20 needed)
+    out, summary = report(res)
+    assert summary["budget_choice"]["steps"] is None and "waiting for the 8000-step row" in out
+    assert summary["budget_choice"]["by_steps"]["4000"] == {"complete": True, "max_spread_pct": 20.0, "qualifies": False}
+    _budget_row(d, 8000, {("lever-pull", "koopmanflow"): (30, 25, 34)})  # range 18: qualifies
+    out, summary = report(res)
+    assert summary["budget_choice"]["steps"] == 8000 and summary["ladder_at_budget"]["steps"] == 8000
+    assert "The ladder's budget by the rule: 8000 (every seed range below 20 points)" in out
+    _budget_row(d, 8000, {("lever-pull", "koopmanflow"): (30, 25, 40)})  # range 30: no budget qualifies
+    assert report(res)[1]["budget_choice"]["steps"] == 8000  # the pre-registered fallback, the largest
+    assert "no budget qualifies" in report(res)[0]
+    _budget_row(d, 1500, {})  # every range 0 at 1500: the smallest that qualifies wins
+    assert report(res)[1]["budget_choice"]["steps"] == 1500
+
+
+def test_the_ladder_at_its_budget_applies_the_preregistered_two_se_rule(tmp_path):
+    res = tmp_path / "results"
+    d = res / "budget"
+    for steps in (1500, 4000):
+        _budget_row(d, steps, {("plate-slide", "cfm"): (10, 40, 40)})
+    _budget_row(d, 8000, {})
+    tasks = ("drawer-open", "door-open", "button-press-topdown", "window-open")
+    for t, (kf, cfm) in zip(tasks, [((45, 46, 44), (30, 31, 29)),  # +15 points, seeds agree: KoopmanFlow leads
+                                    ((45, 10, 44), (30, 31, 29)),  # +3 with a seed at 20 %: within noise
+                                    ((25, 25, 25), (25, 25, 25)),  # equal, 50 %
+                                    ((20, 21, 19), (40, 41, 39))]):  # -20: cfm leads
+        for seed in range(3):
+            _budget_cell(d, t, "koopmanflow", seed, 8000, kf[seed])
+            _budget_cell(d, t, "cfm", seed, 8000, cfm[seed])
+    out, summary = report(res)
+    lad = summary["ladder_at_budget"]["tasks"]
+    assert lad["drawer-open"]["gap"]["verdict"] == "KoopmanFlow leads" and lad["drawer-open"]["gap"]["points"] == 30.0
+    assert lad["door-open"]["gap"]["verdict"] == "within noise"
+    assert lad["button-press-topdown"]["gap"] == {"points": 0.0, "se": 5.8, "verdict": "within noise"}  # the episodes' SE
+    assert lad["window-open"]["gap"]["verdict"] == "cfm leads"
+    assert lad["plate-slide"]["cfm"] == {"seeds": 3, "mean_pct": 80.0, "min_pct": 80.0, "max_pct": 80.0, "sd_pct": 0.0,
+                                         "successes": 120, "episodes": 150}
+    mm = summary["ladder_at_budget"]["metaworld_mean"]
+    assert mm["gap"]["points"] == round((30 + (66 - 60) + 0 - 40 + 0 + 0) / 6, 1)
+    md = section(out, "The ladder at 8000 steps (success %, the mean of 3 training seeds (min-max); 50 episodes a seed):")
+    assert "| KoopmanFlow | 90 (88-92) |" in md and "| gap (KoopmanFlow - cfm) | +30 (SE" in md
+    assert "KoopmanFlow leads" in md and "cfm leads" in md
+    budget_md = section(out, "Budget and seeds (experiments/budget_seeds.sh; 50 episodes a cell):")
+    assert "drawer-open" not in budget_md and "metaworld-lever-pull" in budget_md  # the study's tasks alone
+    (d / "metaworld-window-open-ladder-metaworld-cfm-seed2-steps8000.json").unlink()
+    out, summary = report(res)
+    assert summary["ladder_at_budget"]["metaworld_mean"] is None and "2 of 3 seeds" in out
