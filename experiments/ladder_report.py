@@ -365,7 +365,7 @@ def chosen_budget(tab: dict | None) -> dict:
             elif per[n]["qualifies"]:
                 steps, why = n, f"every seed range below {BUDGET_RANGE} points"
     if steps is None and why is None:
-        steps, why = BUDGET_STEPS[-1], f"no budget qualifies: the largest (every {BUDGET_RANGE}-point rule failed)"
+        steps, why = BUDGET_STEPS[-1], f"no budget qualifies (each has a seed range of {BUDGET_RANGE} points or more): the largest"
     return {"steps": steps, "why": why, "by_steps": per}
 
 
