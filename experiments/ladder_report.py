@@ -345,6 +345,8 @@ BUDGET_TASKS = ("metaworld-plate-slide", "metaworld-lever-pull")  # experiments/
 BUDGET_STEPS = (1500, 4000, 8000)
 BUDGET_RANGE = 20  # docs/benchmarks.md's pre-registered rule: every (task, method) range below 20 points
 LADDER_SEEDS = 3
+# the ladder's tasks trained by the MetaWorld recipe (ladder-metaworld-<method>: adroit-door too), whose budget the rule sets
+LADDER_AT = (*((t, f"metaworld-{t}") for t in METAWORLD), ("adroit-door", "adroit-door"))
 
 
 def chosen_budget(tab: dict | None) -> dict:
@@ -377,14 +379,14 @@ def ladder_at(tab: dict | None, steps: int) -> dict:
     """The MetaWorld ladder at one budget from the budget folder's cells: per task and method the mean
     success % over its seeds with their range, and docs/benchmarks.md's pre-registered comparison
     (KoopmanFlow minus cfm, its SE the larger of the seeds' and the episodes', a lead at >= 2 SE);
-    the MetaWorld mean likewise once every task has its 3 seeds a method."""
+    the MetaWorld mean (its six tasks; adroit-door beside them) likewise once each has its 3 seeds a method."""
     tab = tab or {}
     out: dict = {"steps": steps, "tasks": {}}
     ses, gaps, means = [], [], {label: [] for _, label in BUDGET_METHODS}
-    for t in METAWORLD:
+    for t, env in LADDER_AT:
         cell: dict = {}
         for _, label in BUDGET_METHODS:
-            row = tab.get(f"metaworld-{t}", {}).get(label, {}).get(steps)
+            row = tab.get(env, {}).get(label, {}).get(steps)
             if row is None:
                 cell[label] = None
                 continue
@@ -400,9 +402,10 @@ def ladder_at(tab: dict | None, steps: int) -> dict:
             se = max(math.sqrt(a["sd_pct"] ** 2 / a["seeds"] + b["sd_pct"] ** 2 / b["seeds"]),
                      _se_binom(a["successes"] / a["episodes"], a["episodes"], b["successes"] / b["episodes"], b["episodes"]))
             cell["gap"] = {"points": round(gap, 1), "se": round(se, 1), "verdict": _verdict(gap, se)}
-            ses.append(se), gaps.append(gap)
-            for _, label in BUDGET_METHODS:
-                means[label].append(cell[label]["mean_pct"])
+            if t in METAWORLD:
+                ses.append(se), gaps.append(gap)
+                for _, label in BUDGET_METHODS:
+                    means[label].append(cell[label]["mean_pct"])
         else:
             cell["gap"] = None
         out["tasks"][t] = cell
@@ -425,11 +428,12 @@ def _verdict(gap: float, se: float) -> str:
 
 
 def markdown_ladder_at(lad: dict) -> str:
-    lines = ["| method | " + " | ".join(METAWORLD) + " | MetaWorld mean |", "| --- |" + " --- |" * (len(METAWORLD) + 1)]
+    cols = [t for t, _ in LADDER_AT]
+    lines = ["| method | " + " | ".join(cols) + " | MetaWorld mean |", "| --- |" + " --- |" * (len(cols) + 1)]
     mm = lad["metaworld_mean"]
     for _, label in BUDGET_METHODS:
         cells = []
-        for t in METAWORLD:
+        for t in cols:
             c = lad["tasks"][t][label]
             if c is None:
                 cells.append("not run")
@@ -441,7 +445,7 @@ def markdown_ladder_at(lad: dict) -> str:
 
     def gap(g: dict | None) -> str:
         return "-" if g is None else f"{g['points']:+g} (SE {g['se']:g}): {g['verdict']}"
-    lines.append("| gap (KoopmanFlow - cfm) | " + " | ".join(gap(lad["tasks"][t]["gap"]) for t in METAWORLD)
+    lines.append("| gap (KoopmanFlow - cfm) | " + " | ".join(gap(lad["tasks"][t]["gap"]) for t in cols)
                  + f" | {gap(mm['gap'] if mm else None)} |")
     return "\n".join(lines)
 

@@ -254,10 +254,11 @@ def test_a_results_folder_in_the_earlier_layout_still_makes_its_tables(tmp_path)
 
 
 def _budget_cell(d: Path, task: str, method: str, seed: int, steps: int, successes: int) -> None:
-    f = d / f"metaworld-{task}-ladder-metaworld-{method}-seed{seed}-steps{steps}.json"
+    env = task if task.startswith("adroit-") else f"metaworld-{task}"
+    f = d / f"{env}-ladder-metaworld-{method}-seed{seed}-steps{steps}.json"
     _result(f, successes)
     cell = json.loads(f.read_text())
-    cell["env"] = f"metaworld-{task}"
+    cell["env"] = env
     f.write_text(json.dumps(cell))
 
 
@@ -305,12 +306,15 @@ def test_the_ladder_at_its_budget_applies_the_preregistered_two_se_rule(tmp_path
         for seed in range(3):
             _budget_cell(d, t, "koopmanflow", seed, 8000, kf[seed])
             _budget_cell(d, t, "cfm", seed, 8000, cfm[seed])
+    for seed in range(3):  # adroit-door: the MetaWorld recipe, outside the MetaWorld mean
+        _budget_cell(d, "adroit-door", "koopmanflow", seed, 8000, 5)
+        _budget_cell(d, "adroit-door", "cfm", seed, 8000, 40)
     out, summary = report(res)
     lad = summary["ladder_at_budget"]["tasks"]
     assert lad["drawer-open"]["gap"]["verdict"] == "KoopmanFlow leads" and lad["drawer-open"]["gap"]["points"] == 30.0
     assert lad["door-open"]["gap"]["verdict"] == "within noise"
     assert lad["button-press-topdown"]["gap"] == {"points": 0.0, "se": 5.8, "verdict": "within noise"}  # the episodes' SE
-    assert lad["window-open"]["gap"]["verdict"] == "cfm leads"
+    assert lad["window-open"]["gap"]["verdict"] == "cfm leads" and lad["adroit-door"]["gap"]["verdict"] == "cfm leads"
     assert lad["plate-slide"]["cfm"] == {"seeds": 3, "mean_pct": 80.0, "min_pct": 80.0, "max_pct": 80.0, "sd_pct": 0.0,
                                          "successes": 120, "episodes": 150}
     mm = summary["ladder_at_budget"]["metaworld_mean"]
