@@ -18,32 +18,21 @@ CELLS=${CELLS:-"koopmanflow-seed0 cfm-seed0 koopmanflow-seed1 cfm-seed1 koopmanf
 runs=runs/bucket-claim results=results/bucket-claim
 data=data/dexart-bucket.zarr val=data/dexart-bucket-val.zarr
 # shellcheck source=experiments/lib.sh
-source "$(dirname "$0")/lib.sh"  # stage
+source "$(dirname "$0")/lib.sh"  # stage, take_lock, wait_lock, drop_lock
 mkdir -p data "$runs" "$results"
 
-lock=data/.collect-bucket.lock  # one lane collects, the other waits; a lock whose lane is gone is stale
-while [ ! -d "$data" ] || [ ! -d "$val" ]; do
-  if stale_lock "$lock"; then rm -rf "$lock"; fi
-  if mkdir "$lock" 2>/dev/null; then
-    echo $$ > "$lock/pid"
-    [ -d "$data" ] || stage "collect dexart-bucket" $NICE "$BIN/kf-collect" --env dexart-bucket --episodes 100 \
-      --out "$data" --seed 1000 --workers 2
-    [ -d "$val" ] || stage "collect dexart-bucket (held out)" $NICE "$BIN/kf-collect" --env dexart-bucket \
-      --episodes 10 --out "$val" --seed 5000
-    rm -rf "$lock"
-  else
-    sleep 10
-  fi
-done
+wait_lock data/.dexart-bucket.lock  # one lane collects, the other waits (the lock cells.sh takes for this task)
+[ -d "$data" ] || stage "collect dexart-bucket" $NICE "$BIN/kf-collect" --env dexart-bucket --episodes 100 \
+  --out "$data" --seed 1000 --workers 2
+[ -d "$val" ] || stage "collect dexart-bucket (held out)" $NICE "$BIN/kf-collect" --env dexart-bucket \
+  --episodes 10 --out "$val" --seed 5000
+drop_lock
 
 for cell in $CELLS; do
   method=${cell%-seed*} seed=${cell##*-seed}
   steps=(); [ -z "$STEPS" ] || steps=(--steps "$STEPS")
   run=$runs/$cell
-  if stale_lock "$run.lock"; then rm -rf "$run.lock"; fi  # a lane that was stopped (the session ended)
-  if ! mkdir "$run.lock" 2>/dev/null; then echo "== skip $cell: another lane holds it"; continue; fi
-  echo $$ > "$run.lock/pid"
-  trap 'rm -rf "$run.lock"' EXIT
+  if ! take_lock "$run.lock"; then echo "== skip $cell: another lane holds it"; continue; fi
   if [ ! -f "$run/done" ]; then
     stage "train $cell" $NICE "$BIN/kf-train" --experiment "bucket-claim-$method" --data "$data" --val-data "$val" \
       ${steps[@]+"${steps[@]}"} --seed "$seed" --name dexart-bucket --out "$run" --no-progress
@@ -54,6 +43,6 @@ for cell in $CELLS; do
     [ -f "$out" ] || stage "eval $cell $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env dexart-bucket \
       --episodes "$EPISODES" --instances "$inst" --json "$out" --no-progress
   done
-  rm -rf "$run.lock"
+  drop_lock
 done
 echo "bucket claim: lane done ($results/)"

@@ -18,23 +18,18 @@ EPISODES=${EPISODES:-50}
 WORKERS=${WORKERS:-1}
 NICE=${NICE:-nice -n 10}
 # shellcheck source=experiments/lib.sh
-source "$(dirname "$0")/lib.sh"  # stage
+source "$(dirname "$0")/lib.sh"  # stage, take_lock, wait_lock, drop_lock
 mkdir -p data "runs/$GROUP" "results/$GROUP"
 
 demos() { case "$1" in dexart-*) echo "${2:-100}" ;; *) echo "${3:-10}" ;; esac; }
 collect() {  # collect TASK: its demonstrations and held-out ones, once (a lock for two lanes)
   local task=$1 data=data/${1#metaworld-}.zarr val=data/${1#metaworld-}-val.zarr
-  local lock=data/.$task.lock
-  while ! mkdir "$lock" 2>/dev/null; do  # a lock whose lane is gone (a session that ended) is stale
-    if stale_lock "$lock"; then rm -rf "$lock"; fi
-    sleep 5
-  done
-  echo $$ > "$lock/pid"
+  wait_lock "data/.$task.lock"
   [ -d "$data" ] || stage "collect $task" $NICE "$BIN/kf-collect" --env "$task" --episodes "$(demos "$task")" \
     --out "$data" --seed 1000 --no-progress --workers 2
   [ -d "$val" ] || stage "collect $task (held out)" $NICE "$BIN/kf-collect" --env "$task" \
     --episodes "$(demos "$task" 10 5)" --out "$val" --seed 5000 --no-progress
-  rm -rf "$lock"
+  drop_lock
 }
 
 for cell in $CELLS; do
@@ -44,10 +39,7 @@ for cell in $CELLS; do
   if [ -n "$steps" ]; then name=$name-steps$steps stepflag=(--steps "$steps"); fi
   run=runs/$GROUP/$name
   collect "$task"
-  if stale_lock "$run.lock"; then rm -rf "$run.lock"; fi  # a lane that was stopped (the session ended)
-  if ! mkdir "$run.lock" 2>/dev/null; then echo "== skip $name: another lane holds it"; continue; fi
-  echo $$ > "$run.lock/pid"
-  trap 'rm -rf "$run.lock"' EXIT
+  if ! take_lock "$run.lock"; then echo "== skip $name: another lane holds it"; continue; fi
   if [ ! -f "$run/done" ]; then
     stage "train $name" $NICE "$BIN/kf-train" --data "data/${task#metaworld-}.zarr" \
       --val-data "data/${task#metaworld-}-val.zarr" --experiment "$exp" --seed "$seed" --name "$task" \
@@ -61,6 +53,6 @@ for cell in $CELLS; do
     [ -f "$out" ] || stage "eval $name $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$task" \
       --episodes "$EPISODES" ${iflag[@]+"${iflag[@]}"} --workers "$WORKERS" --json "$out" --no-progress
   done
-  rm -rf "$run.lock"
+  drop_lock
 done
 echo "cells: lane done (results/$GROUP/)"

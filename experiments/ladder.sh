@@ -31,7 +31,7 @@ demos_for() {  # the paper's demonstration counts: 10 for MetaWorld and Adroit, 
   case "$1" in dexart-*) echo 100 ;; *) echo 10 ;; esac
 }
 # shellcheck source=experiments/lib.sh
-source "$(dirname "$0")/lib.sh"  # stage
+source "$(dirname "$0")/lib.sh"  # stage, take_lock, drop_lock
 val_demos_for() {  # held-out demonstrations: they measure the fit and train nothing
   case "$1" in dexart-*) echo 10 ;; *) echo 5 ;; esac
 }
@@ -48,10 +48,9 @@ for task in $TASKS; do
     steps=(); [ -z "$STEPS" ] || steps=(--steps "$STEPS")
     run=$runs/$task-$method
     mkdir -p "$(dirname "$run")"
-    if ! mkdir "$run.lock" 2>/dev/null; then  # another ladder.sh is on this cell
-      echo "== skip $task $method: $run.lock is held by another ladder.sh"; continue
+    if ! take_lock "$run.lock"; then  # another ladder.sh is on this cell
+      echo "== skip $task $method: another ladder.sh holds it"; continue
     fi
-    trap 'rmdir "$run.lock" 2>/dev/null || true' EXIT
     if [ ! -f "$run/done" ]; then
       stage "train $task $method" $NICE "$BIN/kf-train" --experiment "$exp" --data "$data" --val-data "$val" \
         ${steps[@]+"${steps[@]}"} --seed "$SEED" --name "$task-$method$suffix" --out "$run" --no-progress $TRAIN_ARGS
@@ -64,7 +63,7 @@ for task in $TASKS; do
       [ -f "$out" ] || stage "eval $task $method $inst" $NICE "$BIN/kf-eval" --ckpt "$run" --env "$task" \
         --episodes "$EPISODES" ${iflag[@]+"${iflag[@]}"} --json "$out" --no-progress
     done
-    rmdir "$run.lock"
+    drop_lock
   done
 done
 echo "ladder done: $results/"

@@ -123,6 +123,40 @@ def test_the_ladder_scripts_parse():
         assert subprocess.run(["bash", "-n", str(ROOT / s)]).returncode == 0, s
 
 
+def _lane(lib: Path, script: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen(["bash", "-c", f"source {lib}; {script}"], stdout=subprocess.PIPE, text=True,
+                            start_new_session=True, **kw)
+
+
+def test_a_lane_holds_its_cell_while_it_lives_and_no_lock_outlives_it(tmp_path):
+    """experiments/lib.sh's kernel locks: a second lane skips a held cell, waits for a held collection, and takes
+    either once the first lane ends (killed, no clean-up run) or drops it; a lock directory of the earlier
+    scripts is replaced."""
+    import os
+    import signal
+
+    lib, cell = ROOT / "experiments" / "lib.sh", tmp_path / "cell.lock"
+
+    def other(script: str) -> str:
+        return subprocess.run(["bash", "-c", f"source {lib}; {script}"], capture_output=True, text=True, timeout=30).stdout.strip()
+
+    first = _lane(lib, f"take_lock {cell} && echo held && sleep 60")  # its stage (sleep) inherits the lock
+    try:
+        assert first.stdout.readline().strip() == "held"
+        assert other(f"take_lock {cell} && echo got || echo busy") == "busy"
+        waiter = _lane(lib, f"wait_lock {cell} && echo waited")
+        assert other(f"take_lock {cell} && echo got || echo busy") == "busy"
+    finally:
+        os.killpg(first.pid, signal.SIGKILL)  # the lane and its stage, as a session's end takes them
+        first.wait()
+    assert waiter.communicate(timeout=30)[0].strip() == "waited"
+    assert other(f"take_lock {cell} && echo got; drop_lock; take_lock {cell} && echo again") == "got\nagain"
+    old = tmp_path / "old.lock"
+    old.mkdir()
+    (old / "pid").write_text("1\n")  # pid 1 lives: the earlier scripts would have skipped this cell for good
+    assert other(f"take_lock {old} && echo got || echo busy") == "got" and old.is_file()
+
+
 def _default(script: str, var: str) -> list[str]:
     """The words of ``VAR=${VAR:-"..."}`` in an experiment script."""
     line = next(ln for ln in (ROOT / "experiments" / script).read_text().splitlines() if ln.startswith(f"{var}=${{{var}:-"))
