@@ -352,7 +352,8 @@ LADDER_AT = (*((t, f"metaworld-{t}") for t in METAWORLD), ("adroit-door", "adroi
 def chosen_budget(tab: dict | None) -> dict:
     """docs/benchmarks.md's rule for the ladder's budget: the smallest of BUDGET_STEPS at which every
     (task, method) of the budget study has its 3 seeds with a range below BUDGET_RANGE points; where
-    none does, the largest. ``steps`` stays None while a budget it depends on lacks a seed."""
+    none does, the largest. ``steps`` stays None while a budget it depends on lacks a seed, unless only
+    the largest is left: then it is the largest either way."""
     tab = tab or {}
     per: dict = {}
     steps, why = None, None
@@ -362,7 +363,9 @@ def chosen_budget(tab: dict | None) -> dict:
         worst = max((r["spread_pct"] for r in rows if r is not None), default=None)
         per[n] = {"complete": complete, "max_spread_pct": worst, "qualifies": complete and worst < BUDGET_RANGE}
         if steps is None and why is None:
-            if not complete:
+            if not complete and n == BUDGET_STEPS[-1]:
+                steps, why = n, f"the smaller budgets failed: {n} by the rule or its fallback, its own row still running"
+            elif not complete:
                 why = f"waiting for the {n}-step row"
             elif per[n]["qualifies"]:
                 steps, why = n, f"every seed range below {BUDGET_RANGE} points"
@@ -383,6 +386,7 @@ def ladder_at(tab: dict | None, steps: int) -> dict:
     tab = tab or {}
     out: dict = {"steps": steps, "tasks": {}}
     ses, gaps, means = [], [], {label: [] for _, label in BUDGET_METHODS}
+    raw: dict = {}  # the unrounded means the gaps are taken from
     for t, env in LADDER_AT:
         cell: dict = {}
         for _, label in BUDGET_METHODS:
@@ -393,19 +397,20 @@ def ladder_at(tab: dict | None, steps: int) -> dict:
             pct = [c["success_pct"] for c in row["seeds"].values()]
             succ = sum(c["successes"] for c in row["seeds"].values())
             eps = sum(c["episodes"] for c in row["seeds"].values())
-            cell[label] = {"seeds": len(pct), "mean_pct": round(sum(pct) / len(pct), 1), "min_pct": min(pct),
+            raw[label] = sum(pct) / len(pct)
+            cell[label] = {"seeds": len(pct), "mean_pct": round(raw[label], 1), "min_pct": min(pct),
                            "max_pct": max(pct), "sd_pct": statistics.stdev(pct) if len(pct) > 1 else None,
                            "successes": succ, "episodes": eps}
         a, b = (cell[label] for _, label in BUDGET_METHODS)
         if a and b and a["seeds"] >= LADDER_SEEDS and b["seeds"] >= LADDER_SEEDS:
-            gap = a["mean_pct"] - b["mean_pct"]
+            gap = raw[BUDGET_METHODS[0][1]] - raw[BUDGET_METHODS[1][1]]
             se = max(math.sqrt(a["sd_pct"] ** 2 / a["seeds"] + b["sd_pct"] ** 2 / b["seeds"]),
                      _se_binom(a["successes"] / a["episodes"], a["episodes"], b["successes"] / b["episodes"], b["episodes"]))
             cell["gap"] = {"points": round(gap, 1), "se": round(se, 1), "verdict": _verdict(gap, se)}
             if t in METAWORLD:
                 ses.append(se), gaps.append(gap)
                 for _, label in BUDGET_METHODS:
-                    means[label].append(cell[label]["mean_pct"])
+                    means[label].append(raw[label])
         else:
             cell["gap"] = None
         out["tasks"][t] = cell

@@ -313,8 +313,13 @@ def test_the_ladder_budget_is_the_smallest_where_every_seed_range_is_below_20_po
     _budget_row(d, 1500, {("plate-slide", "cfm"): (20, 30, 40)})  # range 40 points: fails
     _budget_row(d, 4000, {("lever-pull", "cfm"): (30, 25, 35)})  # range 20 points: fails (below 20 needed)
     out, summary = report(res)
-    assert summary["budget_choice"]["steps"] is None and "waiting for the 8000-step row" in out
     assert summary["budget_choice"]["by_steps"]["4000"] == {"complete": True, "max_spread_pct": 20.0, "qualifies": False}
+    assert summary["budget_choice"]["steps"] == 8000 and "its own row still running" in out  # 8000 either way
+    (d / "metaworld-plate-slide-ladder-metaworld-cfm-seed2-steps4000.json").unlink()
+    out, summary = report(res)
+    assert summary["budget_choice"]["steps"] is None and "waiting for the 4000-step row" in out
+    assert summary["ladder_at_budget"] is None and "The ladder at" not in out
+    _budget_row(d, 4000, {("lever-pull", "cfm"): (30, 25, 35)})
     _budget_row(d, 8000, {("lever-pull", "koopmanflow"): (30, 25, 34)})  # range 18: qualifies
     out, summary = report(res)
     assert summary["budget_choice"]["steps"] == 8000 and summary["ladder_at_budget"]["steps"] == 8000
