@@ -356,21 +356,22 @@ def chosen_budget(tab: dict | None) -> dict:
     the largest is left: then it is the largest either way."""
     tab = tab or {}
     per: dict = {}
-    steps, why = None, None
     for n in BUDGET_STEPS:
         rows = [tab.get(task, {}).get(label, {}).get(n) for task in BUDGET_TASKS for _, label in BUDGET_METHODS]
         complete = all(r is not None and len(r["seeds"]) >= LADDER_SEEDS for r in rows)
         worst = max((r["spread_pct"] for r in rows if r is not None), default=None)
         per[n] = {"complete": complete, "max_spread_pct": worst, "qualifies": complete and worst < BUDGET_RANGE}
-        if steps is None and why is None:
-            if not complete and n == BUDGET_STEPS[-1]:
-                steps, why = n, f"the smaller budgets failed: {n} by the rule or its fallback, its own row still running"
-            elif not complete:
-                why = f"waiting for the {n}-step row"
-            elif per[n]["qualifies"]:
-                steps, why = n, f"every seed range below {BUDGET_RANGE} points"
-    if steps is None and why is None:
-        steps, why = BUDGET_STEPS[-1], f"no budget qualifies (each has a seed range of {BUDGET_RANGE} points or more): the largest"
+    steps, why = BUDGET_STEPS[-1], f"no budget qualifies (each has a seed range of {BUDGET_RANGE} points or more): the largest"
+    for n in BUDGET_STEPS:
+        if per[n]["qualifies"]:
+            steps, why = n, f"every seed range below {BUDGET_RANGE} points"
+            break
+        if not per[n]["complete"]:
+            if n == BUDGET_STEPS[-1]:
+                why = f"the smaller budgets failed: {n} by the rule or its fallback, its own row still running"
+            else:
+                steps, why = None, f"waiting for the {n}-step row"
+            break
     return {"steps": steps, "why": why, "by_steps": per}
 
 
@@ -445,8 +446,7 @@ def markdown_ladder_at(lad: dict) -> str:
             else:
                 cells.append(f"{c['mean_pct']:g} ({c['min_pct']:g}-{c['max_pct']:g})"
                              + ("" if c["seeds"] >= LADDER_SEEDS else f", {c['seeds']} of {LADDER_SEEDS} seeds"))
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {mm[label]:g} |" if mm else
-                     f"| {label} | " + " | ".join(cells) + " | - |")
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {f'{mm[label]:g}' if mm else '-'} |")
 
     def gap(g: dict | None) -> str:
         return "-" if g is None else f"{g['points']:+g} (SE {g['se']:g}): {g['verdict']}"
