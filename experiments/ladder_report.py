@@ -1,6 +1,7 @@
 """The ladder's and the ablations' tables and bar plot, from the per-episode JSON files of kf-eval.
 
     python experiments/ladder_report.py [--results results] [--png docs/ladder.png] [--json results/ladder/summary.json]
+    python experiments/ladder_report.py --docs README.md docs/benchmarks.md [--check]
 
 Reads ``results/ladder/<task>-<method>[-seen|-unseen].json`` (experiments/ladder.sh; method
 ``koopmanflow-dec05``: KoopmanFlow trained with L_decoupled at the paper's lambda_dec 0.5, the earlier
@@ -14,6 +15,12 @@ the ladder's own cell is seed 0) make a table of their own, each cell its seeds'
 A cell without its file is "not run"; a method with no cell run gets no row. Nothing here trains or
 evaluates. ``--results results/experiments/held-out-one`` makes the tables of the earlier ladder, which held one
 demonstration of each MetaWorld and Adroit task's ten (5 of dexart's 100) out of training.
+
+The documents' tables are this report's: ``--docs FILE ...`` rewrites each block between
+``<!-- ladder_report:NAME -->`` and ``<!-- /ladder_report -->`` in those files with the table NAME
+(``doc_tables``), so that no figure of a table is copied by hand; ``--check`` writes nothing and exits
+1 naming each block that differs from the results (tests/test_ladder_report.py runs it on the
+repository's own docs).
 """
 
 from __future__ import annotations
@@ -21,6 +28,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import re
 import statistics
 import sys
 from pathlib import Path
@@ -269,7 +278,8 @@ def h16(results: Path) -> dict | None:
     return out if any(c for row in out.values() for c in row.values()) else None
 
 
-def markdown_h16(tab: dict) -> str:
+def markdown_h16(tab: dict, with_corr: bool = True) -> str:
+    """The T = 16 table; ``with_corr``: with the table of v_var's event correlations on the dexart cells after it."""
     cols = [c for c, _, _ in H16_COLUMNS]
     lines = ["| method | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
     for label, row in tab.items():
@@ -287,7 +297,7 @@ def markdown_h16(tab: dict) -> str:
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     corr = [(label, c, s, v) for label, row in tab.items() for c in cols if row[c]
             for s, v in sorted(row[c]["seeds"].items()) if v.get("corr_naive_highpass") is not None
-            and c.startswith("dexart")]
+            and c.startswith("dexart")] if with_corr else []
     if corr:
         lines += ["", "v_var's event correlation against the naive high-pass's at T = 16 (the paper: 0.228 against "
                       "0.038; the goal: >= 0.2 and >= 2x the high-pass):", "",
@@ -511,9 +521,123 @@ def markdown_compact(lad: dict) -> str:
         lines.append(f"| {row_name} | {mw} | {_pair(row, 'dexart-laptop seen', 'dexart-laptop unseen')} | "
                      f"{_pair(row, 'dexart-bucket seen', 'dexart-bucket unseen')} | {_fmt(row['adroit-door'])} |")
     paper = PAPER["KoopmanFlow"]
-    lines.append(f"| paper: KoopmanFlow (1) | {sum(paper[t] for t in METAWORLD) / len(METAWORLD):.1f} | "
+    lines.append(f"| paper: KoopmanFlow (NFE 1; adroit: its main table) | {sum(paper[t] for t in METAWORLD) / len(METAWORLD):.1f} | "
                  f"{paper['dexart-laptop seen']:g} | {paper['dexart-bucket seen']:g} | {paper['adroit-door']:g} |")
     return "\n".join(lines)
+
+
+def _seed_figs(pcts: list[float]) -> str:
+    """One cell's seeds as a table shows them: '54 / 72 / 100: 75.3 (46)' (mean, range); one seed alone."""
+    figs = " / ".join(f"{v:g}" for v in pcts)
+    return figs if len(pcts) < 2 else f"{figs}: {round(sum(pcts) / len(pcts), 1):g} ({max(pcts) - min(pcts):g})"
+
+
+def markdown_budget_compact(tab: dict) -> str:
+    """docs/benchmarks.md's budget table: a row per task and method of the budget study with a cell run,
+    a column per budget, each cell its seeds' success % with their mean and range."""
+    lines = ["| task | method | " + " | ".join(f"{n} steps" for n in BUDGET_STEPS) + " |",
+             "| --- | --- |" + " --- |" * len(BUDGET_STEPS)]
+    for task in BUDGET_TASKS:
+        for _, label in BUDGET_METHODS:
+            rows = tab.get(task, {}).get(label, {})
+            if not rows:  # nothing of this task and method run: no row
+                continue
+            cells = ["not run" if n not in rows else _seed_figs([c["success_pct"] for _, c in sorted(rows[n]["seeds"].items())])
+                     for n in BUDGET_STEPS]
+            lines.append(f"| {task.removeprefix('metaworld-')} | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def markdown_claim_compact(bc: dict) -> str:
+    """docs/benchmarks.md's bucket-test table: successes of 50 per seed (seen / unseen), the pooled
+    success, each seed's held-out MSE; then the verdict by the pre-registered rule."""
+    lines = ["| method | seed 0 seen / unseen | seed 1 | seed 2 | pooled | held-out MSE, seeds 0 / 1 / 2 |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for beside, rows in ((False, bc["methods"]), (True, bc["beside"])):
+        for label, row in rows.items():
+            cells, mses = [], []
+            for s in (0, 1, 2):
+                got = [row["cells"].get(f"seed{s} {i}") for i in ("seen", "unseen")]
+                cells.append("" if all(c is None for c in got) else
+                             " / ".join("-" if c is None else str(c["successes"]) for c in got))
+                mse = next((c["val_mse_nfe1"] for c in got if c and c["val_mse_nfe1"] is not None), None)
+                if mse is not None:
+                    mses.append(f"{mse:.5f}")
+            lines.append(f"| {'beside it: ' if beside else ''}{label} | " + " | ".join(cells)
+                         + f" | {row['successes']}/{row['episodes']} = {row['pooled_pct']:g} % | {' / '.join(mses) or '-'} |")
+    v = bc.get("verdict")
+    lines += ["", "**Verdict by the rule: " + ("not yet** (both methods need all six cells)" if v is None else
+                                               f"a pooled gap of {v['gap_points']:+.1f} points (SE {v['se_points']:.1f}): "
+                                               f"{v['verdict']}**")]
+    return "\n".join(lines)
+
+
+def markdown_ablation_rows(rows: dict) -> str:
+    """One ablation set's rows that were run: variant, success %, held-out NFE-1 MSE."""
+    lines = ["| variant | success % | held-out MSE |", "| --- | --- | --- |"]
+    for name, c in rows.items():
+        if c is not None:
+            mse = "" if c["val_mse_nfe1"] is None else f"{c['val_mse_nfe1']:.5f}"
+            lines.append(f"| {name} | {_fmt(c)} | {mse} |")
+    return "\n".join(lines)
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+
+
+def doc_tables(results: Path) -> dict[str, str]:
+    """The tables the documents hold, by block name (``<!-- ladder_report:NAME -->``); a table whose
+    results folder is absent is left out."""
+    lad, abl, bc, t16, bud = ladder(results), ablations(results), bucket_claim(results), h16(results), budget(results)
+    out = {"ladder": markdown(lad, {}), "ladder-compact": markdown_compact(lad)}
+    out.update({f"ablations-{_slug(task)}": markdown_ablation_rows(rows) for task, rows in abl.items()})
+    if bc:
+        out["bucket-claim"] = markdown_claim_compact(bc)
+    if t16:
+        out["h16"] = markdown_h16(t16, with_corr=False)
+    if bud:
+        out["budget"] = markdown_budget_compact(bud)
+        choice = chosen_budget(bud)
+        if choice["steps"]:
+            out["ladder-at-budget"] = markdown_ladder_at(ladder_at(bud, choice["steps"]))
+    return out
+
+
+BLOCK = re.compile(r"(<!-- ladder_report:(?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- /ladder_report -->)", re.S)
+OPEN = "<!-- ladder_report:"
+
+
+def sync_docs(paths: list[Path], tables: dict[str, str], check: bool) -> list[str]:
+    """Put each block's table into its file (all files written only when all parse; each by a rename,
+    so no file is left half written); with ``check`` write nothing. Returns 'file: block' for each
+    block whose text differs from its table. A block naming no table, or an opening marker without
+    its closing one, is an error (ValueError) that names the file and the block."""
+    new_texts, stale = {}, []
+    for p in paths:
+        text = p.read_text()
+        if len(BLOCK.findall(text)) != text.count(OPEN):
+            raise ValueError(f"{p}: a '{OPEN}NAME -->' marker without its '<!-- /ladder_report -->' (or one "
+                             f"whose NAME is not lower-case letters, digits and '-')")
+
+        def fill(m: re.Match, p: Path = p) -> str:
+            name = m["name"]
+            if name not in tables:
+                raise ValueError(f"{p}: block {name!r} names no table of this report (its results may be missing); "
+                                 f"expected one of {sorted(tables)}")
+            body = tables[name].rstrip("\n") + "\n"
+            if m["body"] != body:
+                stale.append(f"{p}: {name}")
+            return m.group(1) + body + m.group(4)
+
+        new_texts[p] = BLOCK.sub(fill, text)
+    if not check:
+        for p, text in new_texts.items():
+            if text != p.read_text():
+                tmp = p.with_name(f".{p.name}.tmp")
+                tmp.write_text(text)
+                os.replace(tmp, p)
+    return stale
 
 
 def plot(lad: dict, png: Path) -> None:
@@ -550,8 +674,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results", default="results")
     ap.add_argument("--png", default="docs/ladder.png")
     ap.add_argument("--json", default="results/ladder/summary.json")
+    ap.add_argument("--docs", nargs="+", type=Path, default=[], metavar="FILE",
+                    help="rewrite the ladder_report blocks of these Markdown files with their tables")
+    ap.add_argument("--check", action="store_true",
+                    help="with --docs: write nothing; exit 1 naming each block that differs from the results")
     a = ap.parse_args(argv)
     results = Path(a.results)
+    if a.check and not a.docs:
+        ap.error("--check needs --docs FILE ...")
+    if a.docs:
+        try:
+            stale = sync_docs(a.docs, doc_tables(results), check=a.check)
+        except (OSError, ValueError) as e:
+            print(f"ladder_report: {e}", file=sys.stderr)
+            return 2
+        if a.check:
+            if stale:
+                print("ladder_report: these tables differ from the results under " f"{results}/ (a results file "
+                      "changed, or a table was edited by hand):\n  " + "\n  ".join(stale) + "\nregenerate them: "
+                      "python experiments/ladder_report.py --docs " + " ".join(map(str, a.docs)), file=sys.stderr)
+                return 1
+            print(f"ladder_report: the tables of {len(a.docs)} file(s) match the results")
+            return 0
+        print(f"ladder_report: {len(stale)} table(s) rewritten" + (f": {', '.join(stale)}" if stale else ""))
     lad, abl, sd = ladder(results), ablations(results), seeds(results)
     print(markdown(lad, abl))
     print()

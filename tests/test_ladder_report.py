@@ -366,3 +366,43 @@ def test_the_ladder_at_its_budget_applies_the_preregistered_two_se_rule(tmp_path
     (d / "metaworld-window-open-ladder-metaworld-cfm-seed2-steps8000.json").unlink()
     out, summary = report(res)
     assert summary["ladder_at_budget"]["metaworld_mean"] is None and "2 of 3 seeds" in out
+
+
+def _docs_run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "experiments" / "ladder_report.py"), "--png", "", "--json", "", *args],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+
+
+def test_the_documents_tables_are_the_reports_own():
+    """README.md's and docs/benchmarks.md's generated tables equal what the committed results make:
+    a results file committed without its tables regenerated, or a figure edited by hand, fails here."""
+    run = _docs_run("--docs", "README.md", "docs/benchmarks.md", "--check")
+    assert run.returncode == 0, run.stdout + run.stderr
+    for doc in ("README.md", "docs/benchmarks.md"):
+        assert "<!-- ladder_report:" in (ROOT / doc).read_text()
+
+
+def test_docs_blocks_are_rewritten_in_place_and_checked(tmp_path):
+    res = tmp_path / "results"
+    for seed, n in enumerate((40, 30, 45)):
+        _budget_cell(res / "budget", "lever-pull", "koopmanflow", seed, 1500, n)
+    doc = tmp_path / "doc.md"
+    before = "# Title\n\nprose before\n\n<!-- ladder_report:budget -->\n| an old | table |\n<!-- /ladder_report -->\nprose after\n"
+    doc.write_text(before)
+    stale = _docs_run("--results", str(res), "--docs", str(doc), "--check")
+    assert stale.returncode == 1 and f"{doc}: budget" in stale.stderr and "regenerate" in stale.stderr
+    assert doc.read_text() == before  # --check writes nothing
+    wrote = _docs_run("--results", str(res), "--docs", str(doc))
+    assert wrote.returncode == 0, wrote.stderr
+    text = doc.read_text()
+    assert text.startswith("# Title\n\nprose before\n\n<!-- ladder_report:budget -->\n| task | method | 1500 steps |")
+    assert "| lever-pull | KoopmanFlow | 80 / 60 / 90: 76.7 (30) | not run | not run |\n<!-- /ladder_report -->\nprose after\n" in text
+    assert not list(tmp_path.glob(".*.tmp"))
+    assert _docs_run("--results", str(res), "--docs", str(doc), "--check").returncode == 0
+    # a block naming no table, and an opening marker without its closing one: an error naming it, nothing written
+    for bad, says in (("<!-- ladder_report:no-such-table -->\n|x|\n<!-- /ladder_report -->\n", "'no-such-table' names no table"),
+                      ("<!-- ladder_report:budget -->\n|x|\n", "without its '<!-- /ladder_report -->'")):
+        doc.write_text(bad)
+        run = _docs_run("--results", str(res), "--docs", str(doc))
+        assert run.returncode == 2 and str(doc) in run.stderr and says in run.stderr, run.stderr
+        assert doc.read_text() == bad
