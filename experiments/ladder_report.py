@@ -582,6 +582,44 @@ def markdown_ablation_rows(rows: dict) -> str:
     return "\n".join(lines)
 
 
+CORR_KEYS = ("corr_v_var", "corr_naive_highpass", "corr_v_var_within", "corr_naive_highpass_within")
+
+
+def corr_groups(bc: dict | None, t16: dict | None) -> list[tuple[str, list[dict]]]:
+    """The dexart-bucket KoopmanFlow cells with kf-eval's analysis, grouped as docs/benchmarks.md shows
+    them: (label, cells in seed order, seen before unseen)."""
+    groups = []
+    if bc:
+        for label, row in ((CLAIM_METHODS[0][1], bc["methods"].get(CLAIM_METHODS[0][1])),
+                           (CLAIM_BESIDE[1][1], bc["beside"].get(CLAIM_BESIDE[1][1]))):
+            if row:
+                seeds = sorted({int(k.split()[0].removeprefix("seed")) for k in row["cells"]})
+                which = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]}"
+                groups.append((f"T = 4, {label}, {which}", [row["cells"][k] for k in sorted(row["cells"])]))
+    for label, row in (t16 or {}).items():
+        cells = [c for col in ("dexart-bucket seen", "dexart-bucket unseen") if row.get(col)
+                 for _, c in sorted(row[col]["seeds"].items())]
+        if cells:
+            groups.append((f"T = 16, {label}", cells))
+    return [(label, [c for c in cells if c.get("corr_naive_highpass") is not None]) for label, cells in groups
+            if any(c.get("corr_naive_highpass") is not None and c.get("corr_v_var") is not None for c in cells)]
+
+
+def markdown_corr(bc: dict | None, t16: dict | None) -> str:
+    """v_var's event correlation against the naive high-pass's on the dexart-bucket KoopmanFlow cells,
+    beside the paper's: two cells as 'seen / unseen', more as their range."""
+    lines = ["| dexart-bucket, 50 episodes a cell | cells | v_var | naive high-pass | v_var within | high-pass within |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for label, cells in corr_groups(bc, t16):
+        figs = []
+        for k in CORR_KEYS:
+            v = [c[k] for c in cells if c.get(k) is not None]
+            figs.append("-" if not v else " / ".join(f"{x:.3f}" for x in v) if len(v) <= 2 else f"{min(v):.3f} to {max(v):.3f}")
+        lines.append(f"| {label} | {len(cells)} | " + " | ".join(figs) + " |")
+    lines.append("| the paper (its real-robot runs) | | 0.228 | 0.038 | | |")
+    return "\n".join(lines)
+
+
 def _slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
@@ -596,6 +634,8 @@ def doc_tables(results: Path) -> dict[str, str]:
         out["bucket-claim"] = markdown_claim_compact(bc)
     if t16:
         out["h16"] = markdown_h16(t16, with_corr=False)
+    if corr_groups(bc, t16):
+        out["correlations"] = markdown_corr(bc, t16)
     if bud:
         out["budget"] = markdown_budget_compact(bud)
         choice = chosen_budget(bud)

@@ -406,3 +406,31 @@ def test_docs_blocks_are_rewritten_in_place_and_checked(tmp_path):
         run = _docs_run("--results", str(res), "--docs", str(doc))
         assert run.returncode == 2 and str(doc) in run.stderr and says in run.stderr, run.stderr
         assert doc.read_text() == bad
+
+
+def _analysed(path: Path, v_var: float | None, highpass: float) -> None:
+    """A bucket cell with kf-eval's pooled analysis (v_var None: a model without an HKFFN)."""
+    _masked(path, 20)
+    d = json.loads(path.read_text())
+    d["analysis"] = {"corr_v_var": v_var, "corr_naive_highpass": highpass}
+    path.write_text(json.dumps(d))
+
+
+def test_the_correlation_table_groups_the_bucket_cells_beside_the_paper(tmp_path):
+    res = tmp_path / "results"
+    d = res / "bucket-claim"
+    for s, (a, b) in enumerate([(0.01, -0.02), (0.05, -0.03), (-0.04, 0.02)]):
+        _analysed(d / f"koopmanflow-seed{s}-seen.json", a, -0.09)
+        _analysed(d / f"koopmanflow-seed{s}-unseen.json", b, -0.08)
+        _analysed(d / f"cfm-seed{s}-seen.json", None, -0.07)  # no v_var: no row of its own
+    _masked(d / "dmd_identity-seed0-seen.json", 20)  # no analysis: left out
+    _analysed(res / "h16" / "h16-dexart-bucket-koopmanflow-seed0-seen.json", 0.21, 0.05)
+    _analysed(res / "h16" / "h16-dexart-bucket-koopmanflow-seed0-unseen.json", 0.25, 0.06)
+    doc = tmp_path / "doc.md"
+    doc.write_text("<!-- ladder_report:correlations -->\n<!-- /ladder_report -->\n")
+    run = _docs_run("--results", str(res), "--docs", str(doc))
+    assert run.returncode == 0, run.stderr
+    rows = doc.read_text().splitlines()[3:-1]
+    assert rows == ["| T = 4, KoopmanFlow (w/o L_decoupled) NFE 1, seeds 0-2 | 6 | -0.040 to 0.050 | -0.090 to -0.080 | - | - |",
+                    "| T = 16, KoopmanFlow, onestep | 2 | 0.210 / 0.250 | 0.050 / 0.060 | - | - |",
+                    "| the paper (its real-robot runs) | | 0.228 | 0.038 | | |"], rows
