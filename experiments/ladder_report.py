@@ -730,7 +730,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if a.check:
             if stale:
-                print("ladder_report: these tables differ from the results under " f"{results}/ (a results file "
+                print(f"ladder_report: these tables differ from the results under {results}/ (a results file "
                       "changed, or a table was edited by hand):\n  " + "\n  ".join(stale) + "\nregenerate them: "
                       "python experiments/ladder_report.py --docs " + " ".join(map(str, a.docs)), file=sys.stderr)
                 return 1
