@@ -624,10 +624,9 @@ def _slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 
-def doc_tables(results: Path) -> dict[str, str]:
-    """The tables the documents hold, by block name (``<!-- ladder_report:NAME -->``); a table whose
-    results folder is absent is left out."""
-    lad, abl, bc, t16, bud = ladder(results), ablations(results), bucket_claim(results), h16(results), budget(results)
+def doc_tables(lad: dict, abl: dict, bc: dict | None, t16: dict | None, bud: dict | None) -> dict[str, str]:
+    """The tables the documents hold, by block name (``<!-- ladder_report:NAME -->``), from the
+    report's gathered results; a table whose results folder is absent is left out."""
     out = {"ladder": markdown(lad, {}), "ladder-compact": markdown_compact(lad)}
     out.update({f"ablations-{_slug(task)}": markdown_ablation_rows(rows) for task, rows in abl.items()})
     if bc:
@@ -722,9 +721,11 @@ def main(argv: list[str] | None = None) -> int:
     results = Path(a.results)
     if a.check and not a.docs:
         ap.error("--check needs --docs FILE ...")
+    lad, abl, sd = ladder(results), ablations(results), seeds(results)
+    bc, t16, bud = bucket_claim(results), h16(results), budget(results)
     if a.docs:
         try:
-            stale = sync_docs(a.docs, doc_tables(results), check=a.check)
+            stale = sync_docs(a.docs, doc_tables(lad, abl, bc, t16, bud), check=a.check)
         except (OSError, ValueError) as e:
             print(f"ladder_report: {e}", file=sys.stderr)
             return 2
@@ -737,11 +738,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"ladder_report: the tables of {len(a.docs)} file(s) match the results")
             return 0
         print(f"ladder_report: {len(stale)} table(s) rewritten" + (f": {', '.join(stale)}" if stale else ""))
-    lad, abl, sd = ladder(results), ablations(results), seeds(results)
     print(markdown(lad, abl))
     print()
     print(markdown_compact(lad))
-    bc, t16, bud = bucket_claim(results), h16(results), budget(results)
     for data, title, md in (
             (sd, "MetaWorld and dexart-laptop over training seeds (success % per seed, seed 0 first; the mean in "
                  "brackets):", markdown_seeds),
