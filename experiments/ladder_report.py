@@ -278,8 +278,8 @@ def h16(results: Path) -> dict | None:
     return out if any(c for row in out.values() for c in row.values()) else None
 
 
-def markdown_h16(tab: dict, with_corr: bool = True) -> str:
-    """The T = 16 table; ``with_corr``: with the table of v_var's event correlations on the dexart cells after it."""
+def markdown_h16(tab: dict) -> str:
+    """The T = 16 table: per method and cell the success % of each seed, the first seed's mask and held-out MSE."""
     cols = [c for c, _, _ in H16_COLUMNS]
     lines = ["| method | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
     for label, row in tab.items():
@@ -295,16 +295,6 @@ def markdown_h16(tab: dict, with_corr: bool = True) -> str:
             cells.append(figs + (f" ({x['mean_pct']:g})" if len(x["seeds"]) > 1 else "")
                          + f" [{first['mask'] or 'no HKFFN'}{mse}]")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    corr = [(label, c, s, v) for label, row in tab.items() for c in cols if row[c]
-            for s, v in sorted(row[c]["seeds"].items()) if v.get("corr_naive_highpass") is not None
-            and c.startswith("dexart")] if with_corr else []
-    if corr:
-        lines += ["", "v_var's event correlation against the naive high-pass's at T = 16 (the paper: 0.228 against "
-                      "0.038; the goal: >= 0.2 and >= 2x the high-pass):", "",
-                  "| method | cell | v_var | naive high-pass | v_var within | high-pass within |",
-                  "| --- | --- | --- | --- | --- | --- |"]
-        for label, c, seed, v in corr:
-            lines.append(f"| {label} | {c}, seed {seed} | {_corrs(v)} |")
     return "\n".join(lines)
 
 
@@ -632,7 +622,7 @@ def doc_tables(lad: dict, abl: dict, bc: dict | None, t16: dict | None, bud: dic
     if bc:
         out["bucket-claim"] = markdown_claim_compact(bc)
     if t16:
-        out["h16"] = markdown_h16(t16, with_corr=False)
+        out["h16"] = markdown_h16(t16)
     if corr_groups(bc, t16):
         out["correlations"] = markdown_corr(bc, t16)
     if bud:
@@ -750,6 +740,9 @@ def main(argv: list[str] | None = None) -> int:
             (bud, "Budget and seeds (experiments/budget_seeds.sh; 50 episodes a cell):", markdown_budget)):
         if data:
             print(f"\n{title}\n\n{md(data)}")
+    if corr_groups(bc, t16):
+        print("\nv_var's event correlation against the naive high-pass's on dexart-bucket (the paper: 0.228 against "
+              f"0.038; the goal: >= 0.2 and >= 2x the high-pass):\n\n{markdown_corr(bc, t16)}")
     choice = chosen_budget(bud)
     lad_at = ladder_at(bud, choice["steps"]) if choice["steps"] else None
     print(f"\nThe ladder's budget by the rule: {choice['steps'] or 'not yet'} ({choice['why']})")

@@ -255,7 +255,10 @@ def test_the_t16_table_gathers_variants_tasks_and_seeds(tmp_path):
     md = section(out, "T = 16, 8 executed (success %, seed 0 first; [frozen mask of the first seed, held-out MSE]):")
     assert "| KoopmanFlow, onestep | not run | not run | 80 / 60 (70) [kept 0,1 / var 2,3,4, MSE 0.001] | not run |" in md
     assert "| cfm | not run | not run | 40 [no HKFFN, MSE 0.001] | not run |" in md
-    assert "| KoopmanFlow, forecast | dexart-bucket seen, seed 0 | 0.250 | 0.050 | 1.000 | - |" in out
+    corr = section(out, "v_var's event correlation against the naive high-pass's on dexart-bucket (the paper: "
+                        "0.228 against 0.038; the goal: >= 0.2 and >= 2x the high-pass):")
+    assert "| T = 16, KoopmanFlow, forecast | 1 | 0.250 | 0.050 | 1.000 | - |" in corr
+    assert out.count("| 0.250 |") == 1  # printed once: the T = 16 table carries no correlations of its own
 
 
 def test_the_budget_table_gives_each_budget_its_seeds_mean_and_spread(tmp_path):
