@@ -379,41 +379,91 @@ def _se_binom(p1: float, n1: int, p2: float, n2: int) -> float:
     return 100 * math.sqrt(p1 * (1 - p1) / n1 + p2 * (1 - p2) / n2)
 
 
-def ladder_at(tab: dict | None, steps: int) -> dict:
+# the dexart columns beside it, each at its own recipe (100 demonstrations, 4000 x 128): the laptop's seeds
+# from the ladder (seed 0) and results/experiments/seeds, the bucket's from its pre-registered test, whose
+# pooled verdict stands for it (so its columns give no verdict of their own)
+DEXART_AT = ("dexart-laptop seen", "dexart-laptop unseen", "dexart-bucket seen", "dexart-bucket unseen")
+
+
+def dexart_seeds(results: Path) -> dict:
+    """{column: {method label: {seed: cell}}} for DEXART_AT, KoopmanFlow and cfm: every training seed found."""
+    out: dict = {}
+    for col in DEXART_AT:
+        task, inst = col.split()
+        for key, label in BUDGET_METHODS:
+            cells = {}
+            if task == "dexart-laptop":
+                cells[0] = _cell(results / "ladder" / f"{task}-{key}-{inst}.json")
+                for f in sorted(_sub(results, "seeds").glob(f"{task}-{key}-{inst}-seed*.json")):
+                    if f.stem.rsplit("-seed", 1)[1].isdigit():
+                        cells[int(f.stem.rsplit("-seed", 1)[1])] = _cell(f)
+            else:
+                for f in sorted((results / "bucket-claim").glob(f"{key}-seed*-{inst}.json")):
+                    seed = f.stem.removeprefix(f"{key}-seed").removesuffix(f"-{inst}")
+                    if seed.isdigit():
+                        cells[int(seed)] = _cell(f)
+            cells = {k: c for k, c in sorted(cells.items()) if c is not None}
+            if cells:
+                out.setdefault(col, {})[label] = cells
+    return out
+
+
+def _over_seeds(cells: list[dict]) -> tuple[dict, float]:
+    """One method's cell over its seeds (mean %, range, SD, pooled successes) and its unrounded mean."""
+    pct = [c["success_pct"] for c in cells]
+    mean = sum(pct) / len(pct)
+    return {"seeds": len(pct), "mean_pct": round(mean, 1), "min_pct": min(pct), "max_pct": max(pct),
+            "sd_pct": statistics.stdev(pct) if len(pct) > 1 else None,
+            "successes": sum(c["successes"] for c in cells), "episodes": sum(c["episodes"] for c in cells),
+            "steps": sorted({c["steps"] for c in cells if c.get("steps")})}, mean
+
+
+def _gap_se(a: dict, b: dict) -> float:
+    """The gap's SE by the pre-registered rule (experiments/README.md): the larger of the seeds' and the episodes'."""
+    return max(math.sqrt(a["sd_pct"] ** 2 / a["seeds"] + b["sd_pct"] ** 2 / b["seeds"]),
+               _se_binom(a["successes"] / a["episodes"], a["episodes"], b["successes"] / b["episodes"], b["episodes"]))
+
+
+def _gap(a: dict | None, b: dict | None, mean_a: float, mean_b: float) -> dict | None:
+    """The pre-registered comparison of two methods' cells: the gap of the means and its SE, a lead at
+    >= 2 SE; None until both have their 3 seeds."""
+    if not (a and b and a["seeds"] >= LADDER_SEEDS and b["seeds"] >= LADDER_SEEDS):
+        return None
+    gap, se = mean_a - mean_b, _gap_se(a, b)
+    return {"points": round(gap, 1), "se": round(se, 1), "verdict": _verdict(gap, se)}
+
+
+def ladder_at(tab: dict | None, steps: int, dexart: dict | None = None) -> dict:
     """The MetaWorld ladder at one budget from the budget folder's cells: per task and method the mean
     success % over its seeds with their range, and docs/benchmarks.md's pre-registered comparison
     (KoopmanFlow minus cfm, its SE the larger of the seeds' and the episodes', a lead at >= 2 SE);
-    the MetaWorld mean (its six tasks; adroit-door beside them) likewise once each has its 3 seeds a method."""
-    tab = tab or {}
+    the MetaWorld mean (its six tasks; adroit-door beside them) likewise once each has its 3 seeds a method.
+    ``dexart`` (dexart_seeds): the dexart columns at their own recipe, judged the same way but the bucket's
+    (``"gap": "the bucket test"``: its pooled, pre-registered verdict)."""
+    tab, dexart = tab or {}, dexart or {}
     out: dict = {"steps": steps, "tasks": {}}
     ses, gaps, means = [], [], {label: [] for _, label in BUDGET_METHODS}
-    raw: dict = {}  # the unrounded means the gaps are taken from
-    for t, env in LADDER_AT:
+    for t, env in (*LADDER_AT, *((c, None) for c in DEXART_AT)):
         cell: dict = {}
+        raw: dict = {}  # the unrounded means the gaps are taken from
         for _, label in BUDGET_METHODS:
-            row = tab.get(env, {}).get(label, {}).get(steps)
-            if row is None:
-                cell[label] = None
-                continue
-            pct = [c["success_pct"] for c in row["seeds"].values()]
-            succ = sum(c["successes"] for c in row["seeds"].values())
-            eps = sum(c["episodes"] for c in row["seeds"].values())
-            raw[label] = sum(pct) / len(pct)
-            cell[label] = {"seeds": len(pct), "mean_pct": round(raw[label], 1), "min_pct": min(pct),
-                           "max_pct": max(pct), "sd_pct": statistics.stdev(pct) if len(pct) > 1 else None,
-                           "successes": succ, "episodes": eps}
-        a, b = (cell[label] for _, label in BUDGET_METHODS)
-        if a and b and a["seeds"] >= LADDER_SEEDS and b["seeds"] >= LADDER_SEEDS:
-            gap = raw[BUDGET_METHODS[0][1]] - raw[BUDGET_METHODS[1][1]]
-            se = max(math.sqrt(a["sd_pct"] ** 2 / a["seeds"] + b["sd_pct"] ** 2 / b["seeds"]),
-                     _se_binom(a["successes"] / a["episodes"], a["episodes"], b["successes"] / b["episodes"], b["episodes"]))
-            cell["gap"] = {"points": round(gap, 1), "se": round(se, 1), "verdict": _verdict(gap, se)}
-            if t in METAWORLD:
-                ses.append(se), gaps.append(gap)
-                for _, label in BUDGET_METHODS:
-                    means[label].append(raw[label])
-        else:
-            cell["gap"] = None
+            if env is None:
+                cells = list(dexart.get(t, {}).get(label, {}).values())
+            else:
+                row = tab.get(env, {}).get(label, {}).get(steps)
+                cells = list(row["seeds"].values()) if row else []
+            cell[label], raw[label] = _over_seeds(cells) if cells else (None, None)
+        (ka, a), (kb, b) = ((label, cell[label]) for _, label in BUDGET_METHODS)
+        cell["gap"] = _gap(a, b, raw[ka], raw[kb])
+        if cell["gap"] and t.startswith("dexart-bucket"):
+            cell["gap"] = "the bucket test"
+        elif cell["gap"] and t in METAWORLD:
+            gaps.append(raw[ka] - raw[kb])
+            ses.append(_gap_se(a, b))
+            for label in (ka, kb):
+                means[label].append(raw[label])
+        if env is None and a is None and b is None:
+            continue
         out["tasks"][t] = cell
     if len(gaps) == len(METAWORLD):
         gap, se = sum(gaps) / len(gaps), math.sqrt(sum(s * s for s in ses)) / len(ses)
@@ -434,24 +484,32 @@ def _verdict(gap: float, se: float) -> str:
 
 
 def markdown_ladder_at(lad: dict) -> str:
-    cols = [t for t, _ in LADDER_AT]
-    lines = ["| method | " + " | ".join(cols) + " | MetaWorld mean |", "| --- |" + " --- |" * (len(cols) + 1)]
+    """The ladder at its budget: the MetaWorld tasks, their mean, then adroit-door and the dexart columns."""
+    mw = [t for t in lad["tasks"] if t in METAWORLD]
+    rest = [t for t in lad["tasks"] if t not in METAWORLD]
     mm = lad["metaworld_mean"]
-    for _, label in BUDGET_METHODS:
-        cells = []
-        for t in cols:
-            c = lad["tasks"][t][label]
-            if c is None:
-                cells.append("not run")
-            else:
-                cells.append(f"{c['mean_pct']:g} ({c['min_pct']:g}-{c['max_pct']:g})"
-                             + ("" if c["seeds"] >= LADDER_SEEDS else f", {c['seeds']} of {LADDER_SEEDS} seeds"))
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {f'{mm[label]:g}' if mm else '-'} |")
 
-    def gap(g: dict | None) -> str:
-        return "-" if g is None else f"{g['points']:+g} (SE {g['se']:g}): {g['verdict']}"
-    lines.append("| gap (KoopmanFlow - cfm) | " + " | ".join(gap(lad["tasks"][t]["gap"]) for t in cols)
-                 + f" | {gap(mm['gap'] if mm else None)} |")
+    def fig(c: dict | None) -> str:
+        if c is None:
+            return "not run"
+        return (f"{c['mean_pct']:g} ({c['min_pct']:g}-{c['max_pct']:g})"
+                + ("" if c["seeds"] >= LADDER_SEEDS else f", {c['seeds']} of {LADDER_SEEDS} seeds"))
+
+    def gap(g: dict | str | None) -> str:
+        return "-" if g is None else g if isinstance(g, str) else f"{g['points']:+g} (SE {g['se']:g}): {g['verdict']}"
+
+    def head(t: str) -> str:  # a dexart column at its own recipe says so
+        steps = sorted({n for c in lad["tasks"][t].values() if isinstance(c, dict) and "steps" in c for n in c["steps"]})
+        return t if not t.startswith("dexart") or not steps else f"{t} ({'/'.join(map(str, steps))} steps)"
+
+    lines = ["| method | " + " | ".join([*mw, "MetaWorld mean", *map(head, rest)]) + " |", "| --- |" + " --- |" * (len(mw) + 1 + len(rest))]
+    for _, label in BUDGET_METHODS:
+        cells = [*(fig(lad["tasks"][t][label]) for t in mw), f"{mm[label]:g}" if mm else "-",
+                 *(fig(lad["tasks"][t][label]) for t in rest)]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    cells = [*(gap(lad["tasks"][t]["gap"]) for t in mw), gap(mm["gap"] if mm else None),
+             *(gap(lad["tasks"][t]["gap"]) for t in rest)]
+    lines.append("| gap (KoopmanFlow - cfm) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -614,7 +672,8 @@ def _slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 
-def doc_tables(lad: dict, abl: dict, bc: dict | None, t16: dict | None, bud: dict | None) -> dict[str, str]:
+def doc_tables(lad: dict, abl: dict, bc: dict | None, t16: dict | None, bud: dict | None,
+               dx: dict | None = None) -> dict[str, str]:
     """The tables the documents hold, by block name (``<!-- ladder_report:NAME -->``), from the
     report's gathered results; a table whose results folder is absent is left out."""
     out = {"ladder": markdown(lad, {}), "ladder-compact": markdown_compact(lad)}
@@ -629,7 +688,7 @@ def doc_tables(lad: dict, abl: dict, bc: dict | None, t16: dict | None, bud: dic
         out["budget"] = markdown_budget_compact(bud)
         choice = chosen_budget(bud)
         if choice["steps"]:
-            out["ladder-at-budget"] = markdown_ladder_at(ladder_at(bud, choice["steps"]))
+            out["ladder-at-budget"] = markdown_ladder_at(ladder_at(bud, choice["steps"], dx))
     return out
 
 
@@ -712,10 +771,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.check and not a.docs:
         ap.error("--check needs --docs FILE ...")
     lad, abl, sd = ladder(results), ablations(results), seeds(results)
-    bc, t16, bud = bucket_claim(results), h16(results), budget(results)
+    bc, t16, bud, dx = bucket_claim(results), h16(results), budget(results), dexart_seeds(results)
     if a.docs:
         try:
-            stale = sync_docs(a.docs, doc_tables(lad, abl, bc, t16, bud), check=a.check)
+            stale = sync_docs(a.docs, doc_tables(lad, abl, bc, t16, bud, dx), check=a.check)
         except (OSError, ValueError) as e:
             print(f"ladder_report: {e}", file=sys.stderr)
             return 2
@@ -744,7 +803,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\nv_var's event correlation against the naive high-pass's on dexart-bucket (the paper: 0.228 against "
               f"0.038; the goal: >= 0.2 and >= 2x the high-pass):\n\n{markdown_corr(bc, t16)}")
     choice = chosen_budget(bud)
-    lad_at = ladder_at(bud, choice["steps"]) if choice["steps"] else None
+    lad_at = ladder_at(bud, choice["steps"], dx) if choice["steps"] else None
     print(f"\nThe ladder's budget by the rule: {choice['steps'] or 'not yet'} ({choice['why']})")
     if lad_at:
         print(f"\nThe ladder at {choice['steps']} steps (success %, the mean of {LADDER_SEEDS} training seeds (min-max); "

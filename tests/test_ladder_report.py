@@ -358,7 +358,7 @@ def test_the_ladder_at_its_budget_applies_the_preregistered_two_se_rule(tmp_path
     assert lad["button-press-topdown"]["gap"] == {"points": 0.0, "se": 5.8, "verdict": "within noise"}  # the episodes' SE
     assert lad["window-open"]["gap"]["verdict"] == "cfm leads" and lad["adroit-door"]["gap"]["verdict"] == "cfm leads"
     assert lad["plate-slide"]["cfm"] == {"seeds": 3, "mean_pct": 80.0, "min_pct": 80.0, "max_pct": 80.0, "sd_pct": 0.0,
-                                         "successes": 120, "episodes": 150}
+                                         "successes": 120, "episodes": 150, "steps": [1500]}
     mm = summary["ladder_at_budget"]["metaworld_mean"]
     assert mm["gap"]["points"] == round((30 + (66 - 60) + 0 - 40 + 0 + 0) / 6, 1)
     md = section(out, "The ladder at 8000 steps (success %, the mean of 3 training seeds (min-max); 50 episodes a seed):")
@@ -369,6 +369,43 @@ def test_the_ladder_at_its_budget_applies_the_preregistered_two_se_rule(tmp_path
     (d / "metaworld-window-open-ladder-metaworld-cfm-seed2-steps8000.json").unlink()
     out, summary = report(res)
     assert summary["ladder_at_budget"]["metaworld_mean"] is None and "2 of 3 seeds" in out
+
+
+def test_the_ladder_at_its_budget_carries_the_dexart_cells_at_their_recipe(tmp_path):
+    """The laptop's seeds (the ladder's seed 0, results/experiments/seeds' 1 and 2) judged by the same rule; the
+    bucket's from its pre-registered test, whose pooled verdict stands for them."""
+    res = tmp_path / "results"
+    for steps in (1500, 4000):
+        _budget_row(res / "budget", steps, {("plate-slide", "cfm"): (10, 40, 40)})  # ranges of 60: 8000
+    _budget_row(res / "budget", 8000, {})
+    for t in ("drawer-open", "door-open", "button-press-topdown", "window-open"):
+        for m in ("koopmanflow", "cfm"):
+            for seed in range(3):
+                _budget_cell(res / "budget", t, m, seed, 8000, 40)
+    for m, figs in (("koopmanflow", (45, 46, 47)), ("cfm", (30, 31, 32))):  # seen: +15, seeds agree
+        for inst, shift in (("seen", 0), ("unseen", -30)):
+            _result(res / "ladder" / f"dexart-laptop-{m}-{inst}.json", figs[0] + shift)
+            _result(res / "experiments" / "seeds" / f"dexart-laptop-{m}-{inst}-seed1.json", figs[1] + shift)
+            for seed in range(3):
+                _result(res / "bucket-claim" / f"{m}-seed{seed}-{inst}.json", 20 + seed)
+    out, summary = report(res)
+    lad = summary["ladder_at_budget"]["tasks"]
+    assert lad["dexart-laptop seen"]["KoopmanFlow"]["seeds"] == 2 and lad["dexart-laptop seen"]["gap"] is None
+    md = section(out, "The ladder at 8000 steps (success %, the mean of 3 training seeds (min-max); 50 episodes a seed):")
+    assert "| 91 (90-92), 2 of 3 seeds |" in md
+    for m, n in (("koopmanflow", 47), ("cfm", 32)):  # the third seed lands
+        for inst, shift in (("seen", 0), ("unseen", -30)):
+            _result(res / "experiments" / "seeds" / f"dexart-laptop-{m}-{inst}-seed2.json", n + shift)
+    out, summary = report(res)
+    lad = summary["ladder_at_budget"]["tasks"]
+    assert lad["dexart-laptop seen"]["gap"]["points"] == 30.0 and lad["dexart-laptop seen"]["gap"]["verdict"] == "KoopmanFlow leads"
+    assert lad["dexart-bucket unseen"]["KoopmanFlow"]["mean_pct"] == 42.0 and lad["dexart-bucket unseen"]["gap"] == "the bucket test"
+    assert summary["ladder_at_budget"]["metaworld_mean"]["gap"]["points"] == 0.0  # the dexart columns stay out of it
+    md = section(out, "The ladder at 8000 steps (success %, the mean of 3 training seeds (min-max); 50 episodes a seed):")
+    header = md.splitlines()[0]
+    assert header.index("lever-pull") < header.index("MetaWorld mean") < header.index("adroit-door") < header.index("dexart-laptop seen")
+    assert md.splitlines()[-1].endswith("| the bucket test | the bucket test |")
+    assert "| dexart-laptop seen (1500 steps) |" in header  # the cells' own budget (the test files say 1500)
 
 
 def _docs_run(*args: str) -> subprocess.CompletedProcess:
