@@ -137,6 +137,17 @@ SEED_COLUMNS = [*((t, f"metaworld-{t}-{{m}}") for t in METAWORLD),
                 ("dexart-laptop seen", "dexart-laptop-{m}-seen"), ("dexart-laptop unseen", "dexart-laptop-{m}-unseen")]
 
 
+def _seed_cells(results: Path, stem: str) -> dict[int, dict]:
+    """{seed: cell} of one ladder cell: seed 0 from results/ladder/<stem>.json, seeds S >= 1 from
+    results/experiments/seeds/<stem>-seed<S>.json; seeds without a file are absent."""
+    cells = {0: _cell(results / "ladder" / f"{stem}.json")}
+    for f in _sub(results, "seeds").glob(f"{stem}-seed*.json"):
+        seed = f.stem.rsplit("-seed", 1)[1]
+        if seed.isdigit():
+            cells[int(seed)] = _cell(f)
+    return {k: c for k, c in sorted(cells.items()) if c is not None}
+
+
 def seeds(results: Path) -> dict:
     """{method label: {column: {"seeds": {seed: success %}, "files": [...], "mean": mean %}}} over the
     MetaWorld and dexart-laptop cells: seed 0 is the ladder's cell, seeds S >= 1 their results/experiments/seeds
@@ -146,15 +157,7 @@ def seeds(results: Path) -> dict:
     for key, label, nfe in SEED_METHODS:
         row = {}
         for col, stem in SEED_COLUMNS:
-            stem = stem.format(m=key)
-            cells = {}
-            c0 = _cell(results / "ladder" / f"{stem}.json")
-            if c0 is not None:
-                cells[0] = c0
-            for f in sorted((_sub(results, "seeds")).glob(f"{stem}-seed*.json")):
-                seed = f.stem.rsplit("-seed", 1)[1]
-                if seed.isdigit():
-                    cells[int(seed)] = _cell(f)
+            cells = _seed_cells(results, stem.format(m=key))
             if cells:
                 pct = {k: cells[k]["success_pct"] for k in sorted(cells)}
                 row[col] = {"seeds": pct, "files": [cells[k]["file"] for k in sorted(cells)],
@@ -385,24 +388,20 @@ def _se_binom(p1: float, n1: int, p2: float, n2: int) -> float:
 DEXART_AT = ("dexart-laptop seen", "dexart-laptop unseen", "dexart-bucket seen", "dexart-bucket unseen")
 
 
-def dexart_seeds(results: Path) -> dict:
-    """{column: {method label: {seed: cell}}} for DEXART_AT, KoopmanFlow and cfm: every training seed found."""
+def dexart_seeds(results: Path, bc: dict | None) -> dict:
+    """{column: {method label: {seed: cell}}} for DEXART_AT, KoopmanFlow and cfm: the laptop's seeds as the
+    seed table finds them, the bucket's from the bucket test (``bc``, bucket_claim's)."""
     out: dict = {}
+    claim = dict(CLAIM_METHODS)
     for col in DEXART_AT:
         task, inst = col.split()
         for key, label in BUDGET_METHODS:
-            cells = {}
             if task == "dexart-laptop":
-                cells[0] = _cell(results / "ladder" / f"{task}-{key}-{inst}.json")
-                for f in sorted(_sub(results, "seeds").glob(f"{task}-{key}-{inst}-seed*.json")):
-                    if f.stem.rsplit("-seed", 1)[1].isdigit():
-                        cells[int(f.stem.rsplit("-seed", 1)[1])] = _cell(f)
+                cells = _seed_cells(results, f"{task}-{key}-{inst}")
             else:
-                for f in sorted((results / "bucket-claim").glob(f"{key}-seed*-{inst}.json")):
-                    seed = f.stem.removeprefix(f"{key}-seed").removesuffix(f"-{inst}")
-                    if seed.isdigit():
-                        cells[int(seed)] = _cell(f)
-            cells = {k: c for k, c in sorted(cells.items()) if c is not None}
+                row = ((bc or {}).get("methods") or {}).get(claim[key]) or {"cells": {}}
+                cells = {int(k.split()[0].removeprefix("seed")): c for k, c in sorted(row["cells"].items())
+                         if k.endswith(f" {inst}")}
             if cells:
                 out.setdefault(col, {})[label] = cells
     return out
@@ -771,7 +770,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.check and not a.docs:
         ap.error("--check needs --docs FILE ...")
     lad, abl, sd = ladder(results), ablations(results), seeds(results)
-    bc, t16, bud, dx = bucket_claim(results), h16(results), budget(results), dexart_seeds(results)
+    bc, t16, bud = bucket_claim(results), h16(results), budget(results)
+    dx = dexart_seeds(results, bc)
     if a.docs:
         try:
             stale = sync_docs(a.docs, doc_tables(lad, abl, bc, t16, bud, dx), check=a.check)
