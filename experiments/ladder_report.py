@@ -512,6 +512,55 @@ def markdown_ladder_at(lad: dict) -> str:
     return "\n".join(lines)
 
 
+def markdown_compact_at(lad: dict, bc: dict | None) -> str:
+    """The README's form of the ladder at its budget: KoopmanFlow and cfm as the means of their seeds
+    (MetaWorld as the mean of its six tasks, seen / unseen in one cell), the gap by the pre-registered
+    rule (the bucket's: the bucket test's pooled verdict), and the paper's row."""
+    tasks, mm = lad["tasks"], lad["metaworld_mean"]
+
+    def fig(t: str, label: str) -> str:
+        c = tasks.get(t, {}).get(label)
+        return "not run" if c is None else f"{c['mean_pct']:g}" + ("" if c["seeds"] >= LADDER_SEEDS else f" ({c['seeds']} of {LADDER_SEEDS} seeds)")
+
+    def mean(label: str) -> str:
+        if mm:
+            return f"{mm[label]:g}"
+        done = sum(bool(tasks.get(t, {}).get("gap")) for t in METAWORLD)
+        return f"{done} of {len(METAWORLD)} tasks at {LADDER_SEEDS} seeds"
+
+    def gap(g: dict | str | None) -> str:
+        if g is None:
+            return "-"
+        if isinstance(g, str):  # the bucket: its test's pooled verdict
+            v = (bc or {}).get("verdict")
+            return "the bucket test" if v is None else f"{v['gap_points']:+g} (SE {v['se_points']:g}): {v['verdict']}"
+        return f"{g['points']:+g} (SE {g['se']:g}): {g['verdict']}"
+
+    def gaps(*ts: str) -> str:  # seen / unseen: one verdict said once where both have it
+        got = [gap(tasks.get(t, {}).get("gap")) for t in ts]
+        if len(set(got)) == 1:
+            return got[0]
+        figs, verdicts = zip(*(g.rsplit(": ", 1) if ": " in g else (g, "") for g in got))
+        return " / ".join(figs) + (f": {verdicts[0]}" if len(set(verdicts)) == 1 else ": " + " / ".join(verdicts))
+
+    dx_steps = sorted({n for t in DEXART_AT for c in tasks.get(t, {}).values() if isinstance(c, dict) and "steps" in c
+                       for n in c["steps"]})
+    budget = f"MetaWorld, adroit {lad['steps']} x 128" + (f"; dexart {'/'.join(map(str, dx_steps))} x 128" if dx_steps else "")
+    lines = [f"| method (NFE 1, the mean of {LADDER_SEEDS} seeds; {budget}) | MetaWorld, 6 tasks (mean) | "
+             "dexart-laptop seen / unseen | dexart-bucket seen / unseen | adroit-door |", "| --- | --- | --- | --- | --- |"]
+    full = {key: name for key, name, _ in SEED_METHODS}  # the rows say what they were trained without
+    for key, label in BUDGET_METHODS:
+        name = full[key]
+        lines.append(f"| {name} | {mean(label)} | {fig('dexart-laptop seen', label)} / {fig('dexart-laptop unseen', label)} | "
+                     f"{fig('dexart-bucket seen', label)} / {fig('dexart-bucket unseen', label)} | {fig('adroit-door', label)} |")
+    lines.append(f"| gap (KoopmanFlow - cfm) | {gap(mm['gap'] if mm else None)} | {gaps('dexart-laptop seen', 'dexart-laptop unseen')} | "
+                 f"{gaps('dexart-bucket seen', 'dexart-bucket unseen')} | {gaps('adroit-door')} |")
+    paper = PAPER["KoopmanFlow"]
+    lines.append(f"| paper: KoopmanFlow (NFE 1; adroit: its main table) | {sum(paper[t] for t in METAWORLD) / len(METAWORLD):.1f} | "
+                 f"{paper['dexart-laptop seen']:g} | {paper['dexart-bucket seen']:g} | {paper['adroit-door']:g} |")
+    return "\n".join(lines)
+
+
 def _rows_run(lad: dict) -> dict:
     """The ladder's rows with at least one cell run (a method not trained at all gets no row)."""
     return {k: row for k, row in lad.items() if any(c is not None for c in row.values())}
@@ -687,7 +736,9 @@ def doc_tables(lad: dict, abl: dict, bc: dict | None, t16: dict | None, bud: dic
         out["budget"] = markdown_budget_compact(bud)
         choice = chosen_budget(bud)
         if choice["steps"]:
-            out["ladder-at-budget"] = markdown_ladder_at(ladder_at(bud, choice["steps"], dx))
+            at = ladder_at(bud, choice["steps"], dx)
+            out["ladder-at-budget"] = markdown_ladder_at(at)
+            out["ladder-at-budget-compact"] = markdown_compact_at(at, bc)
     return out
 
 
@@ -807,7 +858,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nThe ladder's budget by the rule: {choice['steps'] or 'not yet'} ({choice['why']})")
     if lad_at:
         print(f"\nThe ladder at {choice['steps']} steps (success %, the mean of {LADDER_SEEDS} training seeds (min-max); "
-              f"50 episodes a seed):\n\n{markdown_ladder_at(lad_at)}")
+              f"50 episodes a seed):\n\n{markdown_ladder_at(lad_at)}\n\n{markdown_compact_at(lad_at, bc)}")
     if a.json:
         Path(a.json).write_text(json.dumps({"ladder": lad, "ablations": abl, "seeds": sd, "bucket_claim": bc, "h16": t16, "budget": bud,
                                             "budget_choice": choice, "ladder_at_budget": lad_at, "paper": PAPER}, indent=1) + "\n")

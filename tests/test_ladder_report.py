@@ -408,6 +408,46 @@ def test_the_ladder_at_its_budget_carries_the_dexart_cells_at_their_recipe(tmp_p
     assert "| dexart-laptop seen (1500 steps) |" in header  # the cells' own budget (the test files say 1500)
 
 
+def test_the_readmes_ladder_at_its_budget_is_the_means_the_gaps_and_the_paper(tmp_path):
+    """The compact form: MetaWorld's mean once all six tasks have their seeds (until then how many do), seen /
+    unseen in one cell with one verdict said once, the bucket's verdict its test's, the paper's row."""
+    res = tmp_path / "results"
+    for steps in (1500, 4000):
+        _budget_row(res / "budget", steps, {("plate-slide", "cfm"): (10, 40, 40)})
+    _budget_row(res / "budget", 8000, {})
+    for t in ("drawer-open", "door-open", "button-press-topdown", "window-open", "adroit-door"):
+        for m, n in (("koopmanflow", 45), ("cfm", 30)):
+            for seed in range(2 if t == "window-open" else 3):
+                _budget_cell(res / "budget", t, m, seed, 8000, n)
+    for m, figs in (("koopmanflow", (45, 46, 47)), ("cfm", (30, 31, 32))):
+        for inst, shift in (("seen", 0), ("unseen", -30)):
+            _result(res / "ladder" / f"dexart-laptop-{m}-{inst}.json", figs[0] + shift)
+            for seed in (1, 2):
+                _result(res / "experiments" / "seeds" / f"dexart-laptop-{m}-{inst}-seed{seed}.json", figs[seed] + shift)
+            for seed in range(3):
+                _result(res / "bucket-claim" / f"{m}-seed{seed}-{inst}.json", 20 + seed)
+    head = "| method (NFE 1, the mean of 3 seeds; MetaWorld, adroit 8000 x 128; dexart 1500 x 128) |"
+
+    def compact() -> dict[str, str]:  # the printed compact table's rows by their first cell
+        lines = report(res)[0].splitlines()
+        at = next(i for i, line in enumerate(lines) if line.startswith(head))
+        return {line.split(" | ")[0].removeprefix("| "): line for line in lines[at + 2:at + 6]}
+
+    rows = compact()
+    assert rows["KoopmanFlow (w/o L_decoupled)"] == "| KoopmanFlow (w/o L_decoupled) | 5 of 6 tasks at 3 seeds | 92 / 32 | 42 / 42 | 90 |"
+    gap = rows["gap (KoopmanFlow - cfm)"]
+    # seen and unseen share a verdict: said once; the bucket's is its test's pooled one (a gap of 0 contradicts the
+    # paper); adroit-door has its own
+    assert gap == ("| gap (KoopmanFlow - cfm) | - | +30 (SE 4.5) / +30 (SE 4): KoopmanFlow leads | "
+                   "+0 (SE 4): contradicts the paper | +30 (SE 4.7): KoopmanFlow leads |")
+    assert rows["paper: KoopmanFlow (NFE 1; adroit: its main table)"].endswith("| 97.5 | 93.3 | 58 | 86.3 |")
+    for m, n in (("koopmanflow", 45), ("cfm", 30)):  # window-open's third seed: the mean and its verdict
+        _budget_cell(res / "budget", "window-open", m, 2, 8000, n)
+    rows = compact()
+    assert rows["KoopmanFlow (w/o L_decoupled)"].startswith("| KoopmanFlow (w/o L_decoupled) | 86.7 | ")  # 4 x 90, 2 x 80
+    assert rows["gap (KoopmanFlow - cfm)"].startswith("| gap (KoopmanFlow - cfm) | +20 (SE 1.9): KoopmanFlow leads | ")  # sqrt(4 x 4.7² + 2 x 4.6²) / 6
+
+
 def _docs_run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(ROOT / "experiments" / "ladder_report.py"), "--png", "", "--json", "", *args],
                           capture_output=True, text=True, timeout=120, cwd=ROOT)
