@@ -512,6 +512,16 @@ def markdown_ladder_at(lad: dict) -> str:
     return "\n".join(lines)
 
 
+_COMPACT_COLUMNS = "MetaWorld, 6 tasks (mean) | dexart-laptop seen / unseen | dexart-bucket seen / unseen | adroit-door |"
+
+
+def _compact_paper_row() -> str:
+    """The README tables' last row: the paper's KoopmanFlow in the compact columns."""
+    paper = PAPER["KoopmanFlow"]
+    return (f"| paper: KoopmanFlow (NFE 1; adroit: its main table) | {sum(paper[t] for t in METAWORLD) / len(METAWORLD):.1f} | "
+            f"{paper['dexart-laptop seen']:g} | {paper['dexart-bucket seen']:g} | {paper['adroit-door']:g} |")
+
+
 def markdown_compact_at(lad: dict, bc: dict | None) -> str:
     """The README's form of the ladder at its budget: KoopmanFlow and cfm as the means of their seeds
     (MetaWorld as the mean of its six tasks, seen / unseen in one cell), the gap by the pre-registered
@@ -546,8 +556,7 @@ def markdown_compact_at(lad: dict, bc: dict | None) -> str:
     dx_steps = sorted({n for t in DEXART_AT for c in tasks.get(t, {}).values() if isinstance(c, dict) and "steps" in c
                        for n in c["steps"]})
     budget = f"MetaWorld, adroit {lad['steps']} x 128" + (f"; dexart {'/'.join(map(str, dx_steps))} x 128" if dx_steps else "")
-    lines = [f"| method (NFE 1, the mean of {LADDER_SEEDS} seeds; {budget}) | MetaWorld, 6 tasks (mean) | "
-             "dexart-laptop seen / unseen | dexart-bucket seen / unseen | adroit-door |", "| --- | --- | --- | --- | --- |"]
+    lines = [f"| method (NFE 1, the mean of {LADDER_SEEDS} seeds; {budget}) | {_COMPACT_COLUMNS}", "| --- | --- | --- | --- | --- |"]
     full = {key: name for key, name, _ in SEED_METHODS}  # the rows say what they were trained without
     for key, label in BUDGET_METHODS:
         name = full[key]
@@ -555,9 +564,7 @@ def markdown_compact_at(lad: dict, bc: dict | None) -> str:
                      f"{fig('dexart-bucket seen', label)} / {fig('dexart-bucket unseen', label)} | {fig('adroit-door', label)} |")
     lines.append(f"| gap (KoopmanFlow - cfm) | {gap(mm['gap'] if mm else None)} | {gaps('dexart-laptop seen', 'dexart-laptop unseen')} | "
                  f"{gaps('dexart-bucket seen', 'dexart-bucket unseen')} | {gaps('adroit-door')} |")
-    paper = PAPER["KoopmanFlow"]
-    lines.append(f"| paper: KoopmanFlow (NFE 1; adroit: its main table) | {sum(paper[t] for t in METAWORLD) / len(METAWORLD):.1f} | "
-                 f"{paper['dexart-laptop seen']:g} | {paper['dexart-bucket seen']:g} | {paper['adroit-door']:g} |")
+    lines.append(_compact_paper_row())
     return "\n".join(lines)
 
 
@@ -605,8 +612,7 @@ def _pair(row: dict, a: str, b: str) -> str:
 
 def markdown_compact(lad: dict) -> str:
     """The README's table: MetaWorld as the mean of its six tasks, seen / unseen in one cell."""
-    lines = ["| method (NFE) | MetaWorld, 6 tasks (mean) | dexart-laptop seen / unseen | dexart-bucket seen / unseen | adroit-door |",
-             "| --- | --- | --- | --- | --- |"]
+    lines = [f"| method (NFE) | {_COMPACT_COLUMNS}", "| --- | --- | --- | --- | --- |"]
     for row_name, row in _rows_run(lad).items():
         mw = _mean_metaworld(row)
         done = sum(row[t] is not None for t in METAWORLD)
@@ -616,9 +622,7 @@ def markdown_compact(lad: dict) -> str:
             mw = "not run"
         lines.append(f"| {row_name} | {mw} | {_pair(row, 'dexart-laptop seen', 'dexart-laptop unseen')} | "
                      f"{_pair(row, 'dexart-bucket seen', 'dexart-bucket unseen')} | {_fmt(row['adroit-door'])} |")
-    paper = PAPER["KoopmanFlow"]
-    lines.append(f"| paper: KoopmanFlow (NFE 1; adroit: its main table) | {sum(paper[t] for t in METAWORLD) / len(METAWORLD):.1f} | "
-                 f"{paper['dexart-laptop seen']:g} | {paper['dexart-bucket seen']:g} | {paper['adroit-door']:g} |")
+    lines.append(_compact_paper_row())
     return "\n".join(lines)
 
 
