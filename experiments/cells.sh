@@ -6,7 +6,7 @@
 # the run's last checkpoint is evaluated by kf-eval on 50 episodes from seed 100000 (dexart: seen and
 # unseen instances). Runs in runs/<GROUP>/<cell>, results in results/<GROUP>/<cell>[-seen|-unseen].json, the cell
 # being [TASK-]EXPERIMENT-seedSEED[-stepsSTEPS] (TASK where the experiment's name does not hold it).
-# Resumable: a finished stage is skipped, a cut training run continues; two lanes may run at once
+# Resumable: a cell whose results exist is skipped (its run folder may be gone), a finished stage is skipped, a cut training run continues; two lanes may run at once
 # (cells are locked), each with one training thread.
 #   GROUP=h16 CELLS="h16-dexart-bucket-koopmanflow@dexart-bucket@0 h16-metaworld-hammer-cfm@metaworld-hammer@0" experiments/cells.sh
 set -euo pipefail
@@ -38,6 +38,13 @@ for cell in $CELLS; do
   case "$exp" in *"${task#*-}"*) ;; *) name=$task-$name ;; esac  # a generic recipe: the task in the name
   if [ -n "$steps" ]; then name=$name-steps$steps stepflag=(--steps "$steps"); fi
   run=runs/$GROUP/$name
+  insts=""; case "$task" in dexart-*) insts="seen unseen" ;; esac
+  missing=0
+  for inst in ${insts:-none}; do
+    out=results/$GROUP/$name.json; [ "$inst" = none ] || out=results/$GROUP/$name-$inst.json
+    [ -f "$out" ] || missing=1
+  done
+  if [ "$missing" = 0 ]; then echo "== skip $name: its results are in results/$GROUP/"; continue; fi
   collect "$task"
   if ! take_lock "$run.lock"; then echo "== skip $name: another lane holds it"; continue; fi
   if [ ! -f "$run/done" ]; then
@@ -46,7 +53,6 @@ for cell in $CELLS; do
       ${stepflag[@]+"${stepflag[@]}"} --out "$run" --no-progress
     touch "$run/done"
   fi
-  insts=""; case "$task" in dexart-*) insts="seen unseen" ;; esac
   for inst in ${insts:-none}; do
     out=results/$GROUP/$name.json iflag=()
     [ "$inst" = none ] || { out=results/$GROUP/$name-$inst.json; iflag=(--instances "$inst"); }

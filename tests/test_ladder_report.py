@@ -514,3 +514,31 @@ def test_the_correlation_table_groups_the_bucket_cells_beside_the_paper(tmp_path
     assert rows == ["| T = 4, KoopmanFlow (w/o L_decoupled) NFE 1, seeds 0-2 | 6 | -0.040 to 0.050 | -0.090 to -0.080 | - | - |",
                     "| T = 16, KoopmanFlow, onestep | 2 | 0.210 / 0.250 | 0.050 / 0.060 | - | - |",
                     "| the paper (its real-robot runs) | | 0.228 | 0.038 | | |"], rows
+
+
+def test_a_cell_with_its_results_is_not_trained_again(tmp_path):
+    """experiments/cells.sh: a cell whose result files exist is skipped even when its run folder is gone (ignored
+    files do not outlive a machine; results are committed); a cell without them trains, then evaluates."""
+    import os
+    import stat
+
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    for tool in ("kf-collect", "kf-train", "kf-eval"):  # stand-ins that say they ran and make what the script checks
+        body = {"kf-collect": 'out=$(echo "$@" | sed "s/.*--out \\([^ ]*\\).*/\\1/"); mkdir -p "$out"',
+                "kf-train": 'out=$(echo "$@" | sed "s/.*--out \\([^ ]*\\).*/\\1/"); mkdir -p "$out"',
+                "kf-eval": 'out=$(echo "$@" | sed "s/.*--json \\([^ ]*\\).*/\\1/"); echo "{}" > "$out"'}[tool]
+        (bin_ / tool).write_text(f'#!/usr/bin/env bash\necho "{tool} $*" >> "{tmp_path}/calls"\n{body}\n')
+        (bin_ / tool).chmod((bin_ / tool).stat().st_mode | stat.S_IEXEC)
+    env = {**os.environ, "BIN": str(bin_), "GROUP": "g", "NICE": "", "MUJOCO_GL": "egl"}
+    done = tmp_path / "results" / "g" / "metaworld-x-ladder-metaworld-cfm-seed0-steps100.json"
+    done.parent.mkdir(parents=True)
+    done.write_text("{}")
+    cells = "ladder-metaworld-cfm@metaworld-x@0@100 ladder-metaworld-cfm@metaworld-x@1@100"
+    out = subprocess.run(["bash", str(ROOT / "experiments" / "cells.sh")], cwd=tmp_path, capture_output=True, text=True,
+                         env={**env, "CELLS": cells}, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "skip metaworld-x-ladder-metaworld-cfm-seed0-steps100: its results are in" in out.stdout
+    calls = (tmp_path / "calls").read_text()
+    assert "seed 0" not in calls and "--seed 1" in calls
+    assert (tmp_path / "results" / "g" / "metaworld-x-ladder-metaworld-cfm-seed1-steps100.json").is_file()
